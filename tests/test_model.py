@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import subprocess
 import sys
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -13,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from numpy.lib import format as npy_format
 
 from vlsd.errors import DataError, VlsdError
 from vlsd.model import (
@@ -177,14 +180,19 @@ def good_meta() -> dict[str, Any]:
     ("damage", "message"),
     [
         ("missing", "no such file"),
-        ("truncated", "not a readable model file"),
-        ("garbage", "not a readable model file"),
-        ("npy", "bare array"),
+        ("truncated", "not a vlsd model file"),
+        ("garbage", "not a vlsd model file"),
+        ("npy", "not a vlsd model file .expected an .npz archive, but got a bare array"),
+        ("directory", "is a directory"),
+        ("huge_shape", r"head.bias: expected 8 data bytes for its declared shape \(10000000000,\)"),
+        ("zip_bomb", "expected at most 4194304 bytes uncompressed"),
+        ("big_file", "expected at most 4194304 bytes, but got 104857600"),
+        ("odd_member", "unexpected archive member '../evil.npy'"),
         ("version", "format_version 1, but the file has 2"),
         ("no_features", "'features', but it is missing"),
         ("missing_weight", "'lstm2.bias', but it is missing"),
         ("wrong_shape", r"'lstm1.weight_hh' of shape \(64, 16\), but got \(64, 15\)"),
-        ("pickle", "not a readable model file"),
+        ("pickle", "head.bias: expected a numeric dtype, but got object"),
         ("bad_json", "not valid JSON"),
     ],
 )
@@ -197,6 +205,25 @@ def test_bad_files_refused(tmp_path: Path, damage: str, message: str) -> None:
         Path(path).write_bytes(data[: len(data) // 2])
     elif damage == "garbage":
         Path(path).write_bytes(os.urandom(2000))
+    elif damage == "directory":
+        os.mkdir(path)
+    elif damage == "huge_shape":  # a header declaring 40 GB over 8 bytes of data
+        header = io.BytesIO()
+        npy_format.write_array_header_1_0(
+            header, {"descr": "<f4", "fortran_order": False, "shape": (10**10,)}
+        )
+        with zipfile.ZipFile(path, "w") as archive:
+            archive.writestr("head.bias.npy", header.getvalue() + bytes(8))
+    elif damage == "zip_bomb":  # 5 MB of zeros deflate to about 5 kB
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+            archive.writestr("head.bias.npy", bytes(5 * 1024 * 1024))
+    elif damage == "big_file":  # sparse: no disk written
+        with open(path, "wb") as out:
+            out.write(b"PK\x03\x04")
+            out.truncate(100 * 1024 * 1024)
+    elif damage == "odd_member":
+        with zipfile.ZipFile(path, "w") as archive:
+            archive.writestr("../evil.npy", b"")
     elif damage == "npy":
         with open(path, "wb") as out:
             np.save(out, np.zeros(3))
@@ -220,6 +247,7 @@ def test_bad_files_refused(tmp_path: Path, damage: str, message: str) -> None:
     with pytest.raises(DataError, match=message) as info:
         load_model(path)
     assert "\n" not in str(info.value) and path in str(info.value)
+    assert "allow_pickle" not in str(info.value)
 
 
 def test_save_refuses_bad_input_and_writes_nothing(tmp_path: Path) -> None:

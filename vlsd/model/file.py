@@ -2,7 +2,10 @@
 
 Layout: one array per weight (names from `runtime.weight_shapes`, e.g. `lstm1.weight_ih`) and the
 metadata as UTF-8 JSON stored as a uint8 array under `__metadata__`. It is read with
-`np.load(..., allow_pickle=False)`, so a file cannot run code when loaded.
+its own reader, which checks the zip's central directory (member names, declared sizes, at most
+`MAX_MODEL_BYTES` in all) and each `.npy` header (a plain numeric dtype, a shape that matches the
+declared size) before inflating anything, so a file can neither run code (no pickle) nor make the
+reader allocate more than a model's size.
 
 The metadata carries everything needed to use the weights (nanoGPT's checkpoint habit):
 
@@ -27,6 +30,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 import zipfile
 from collections.abc import Mapping
@@ -40,6 +44,12 @@ from vlsd.model.runtime import LstmModel
 FORMAT_NAME = "vlsd-lstm"
 FORMAT_VERSION = 1
 METADATA_KEY = "__metadata__"
+# Bounds checked before anything is inflated: a model is tens of kilobytes (the shipped ones are
+# about 18 kB), so 4 MiB leaves room for much larger networks and refuses a zip bomb unread.
+MAX_MODEL_BYTES = 4 * 1024 * 1024
+MAX_MEMBERS = 64
+MAX_NPY_HEADER = 10_000  # numpy's own default bound on an .npy header
+_MEMBER_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.]{0,63}\.npy")
 REQUIRED_KEYS = (
     "format",
     "format_version",
@@ -108,27 +118,108 @@ def save_model(path: str, weights: Mapping[str, np.ndarray], metadata: Mapping[s
         raise
 
 
-def _read(path: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def _not_model(path: str, why: str) -> DataError:
+    return DataError(f"model {path}: not a vlsd model file ({why})")
+
+
+def _read_npy(path: str, member: zipfile.ZipExtFile, name: str, size: int) -> np.ndarray:
+    """One `.npy` member, its header checked (plain dtype, declared shape matches the member's
+    declared size) before any of its data is read; at most `size` bytes are inflated."""
+    fmt = np.lib.format
     try:
-        loaded = np.load(path, allow_pickle=False)
-        if not isinstance(loaded, np.lib.npyio.NpzFile):
-            raise DataError(f"model {path}: expected an .npz archive, but got a bare array")
-        with loaded:
-            arrays = {name: loaded[name] for name in loaded.files}
+        version = fmt.read_magic(member)
+        if version not in ((1, 0), (2, 0)):
+            raise ValueError(f"expected .npy format 1.0 or 2.0, but got {version}")
+        reader = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+        shape, fortran_order, dtype = reader(member, max_header_size=MAX_NPY_HEADER)
+        header_size = member.tell()
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, SyntaxError) as exc:
+        raise _not_model(path, f"{name}: {_first_line(exc)}") from None
+    if dtype.hasobject or dtype.kind not in "fiu" or dtype.itemsize > 8:
+        raise _not_model(path, f"{name}: expected a numeric dtype, but got {dtype}")
+    if any(dim < 0 for dim in shape):
+        raise _not_model(path, f"{name}: expected a shape of sizes >= 0, but got {shape}")
+    count = 1
+    for dim in shape:
+        count *= dim
+    nbytes = count * dtype.itemsize
+    if nbytes != size - header_size:
+        raise _not_model(
+            path,
+            f"{name}: expected {size - header_size} data bytes for its declared shape "
+            f"{shape}, but the shape needs {nbytes}",
+        )
+    try:
+        data = member.read(nbytes + 1)
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise _not_model(path, f"{name}: {_first_line(exc)}") from None
+    if len(data) != nbytes:
+        raise _not_model(path, f"{name}: expected {nbytes} data bytes, but got {len(data)}")
+    array = np.frombuffer(data, dtype=dtype)
+    return array.reshape(shape, order="F" if fortran_order else "C").copy()
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+def _read_archive(path: str) -> dict[str, np.ndarray]:
+    """The arrays of the archive at `path`; its size, member names, compression and declared
+    sizes are checked from the zip's central directory before anything is inflated."""
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as f:
+            magic = f.read(6)
+        if magic == b"\x93NUMPY":
+            raise _not_model(path, "expected an .npz archive, but got a bare array")
+        if size > MAX_MODEL_BYTES:
+            raise _not_model(path, f"expected at most {MAX_MODEL_BYTES} bytes, but got {size}")
+        if not magic.startswith(b"PK"):
+            raise _not_model(path, "expected an .npz (zip) archive, but got other bytes")
+        with zipfile.ZipFile(path) as archive:
+            infos = archive.infolist()
+            if len(infos) > MAX_MEMBERS:
+                raise _not_model(
+                    path, f"expected at most {MAX_MEMBERS} arrays, but got {len(infos)}"
+                )
+            total = 0
+            for info in infos:
+                if not _MEMBER_NAME.fullmatch(info.filename):
+                    raise _not_model(path, f"unexpected archive member {info.filename[:80]!r}")
+                if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                    raise _not_model(path, f"{info.filename}: unsupported compression")
+                total += info.file_size
+                if total > MAX_MODEL_BYTES:
+                    raise _not_model(
+                        path,
+                        f"expected at most {MAX_MODEL_BYTES} bytes uncompressed, "
+                        f"but the archive declares {total} or more",
+                    )
+            arrays: dict[str, np.ndarray] = {}
+            for info in infos:
+                name = info.filename[: -len(".npy")]
+                if name in arrays:
+                    raise _not_model(path, f"array {name!r} stored twice")
+                with archive.open(info) as member:
+                    arrays[name] = _read_npy(path, member, name, info.file_size)
     except FileNotFoundError:
         raise DataError(f"model {path}: no such file") from None
-    except DataError:
-        raise
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise DataError(f"model {path}: not a readable model file ({reason})") from None
+    except IsADirectoryError:
+        raise DataError(f"model {path}: is a directory, not a model file") from None
+    except (OSError, EOFError, zipfile.BadZipFile, zipfile.LargeZipFile, ValueError) as exc:
+        raise _not_model(path, _first_line(exc)) from None
+    return arrays
+
+
+def _read(path: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    arrays = _read_archive(path)
     raw = arrays.pop(METADATA_KEY, None)
     if raw is None or raw.dtype != np.uint8 or raw.ndim != 1:
         raise DataError(f"model {path}: expected a {METADATA_KEY} entry, but it is missing")
     try:
         metadata = json.loads(raw.tobytes().decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DataError(f"model {path}: metadata is not valid JSON ({exc})") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise DataError(f"model {path}: metadata is not valid JSON ({_first_line(exc)})") from None
     if not isinstance(metadata, dict):
         raise DataError(f"model {path}: expected metadata as a JSON object, but got otherwise")
     return arrays, metadata
