@@ -34,7 +34,7 @@ import re
 import tempfile
 import zipfile
 from collections.abc import Mapping
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -122,7 +122,7 @@ def _not_model(path: str, why: str) -> DataError:
     return DataError(f"model {path}: not a vlsd model file ({why})")
 
 
-def _read_npy(path: str, member: zipfile.ZipExtFile, name: str, size: int) -> np.ndarray:
+def _read_npy(path: str, member: IO[bytes], name: str, size: int) -> np.ndarray:
     """One `.npy` member, its header checked (plain dtype, declared shape matches the member's
     declared size) before any of its data is read; at most `size` bytes are inflated."""
     fmt = np.lib.format
