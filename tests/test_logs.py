@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import gzip
+import io
+import logging
+import sys
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 
 import can
@@ -146,13 +150,15 @@ def test_asc_content_under_a_log_suffix(tmp_path: Path) -> None:
 
 
 def test_unknown_and_unreadable_files(tmp_path: Path) -> None:
-    with pytest.raises(DataError, match=r"expected a suffix among .*but got \.pcap"):
+    with pytest.raises(DataError, match=r"x\.pcap: no such file"):
         read_log(tmp_path / "x.pcap")
+    with pytest.raises(DataError, match="is a directory"):
+        read_log(tmp_path)
     with pytest.raises(DataError, match="no such file"):
         read_log(tmp_path / "absent.blf")
     text = tmp_path / "notes.log"
     text.write_text("hello\nthis is not a CAN log\n")
-    with pytest.raises(DataError, match="match none"):
+    with pytest.raises(DataError, match="expected a CAN log .* match none"):
         read_log(text)
     blf = tmp_path / "fake.blf"
     blf.write_bytes(b"not a blf file at all" * 10)
@@ -182,3 +188,122 @@ def test_real_log_and_mf4_hold_the_same_frames() -> None:
     assert len(from_log) == 1815
     same_frames(from_mf4, from_log)
     assert {m.channel for m in from_log} == {"can1", "can2"}
+
+
+def write_candump_l(path: Path, sent: list[can.Message]) -> None:
+    with can.Logger(str(path.with_suffix(".log"))) as writer:
+        for msg in sent:
+            writer.on_message_received(msg)
+    if path.suffix != ".log":
+        path.with_suffix(".log").rename(path)
+
+
+@pytest.mark.parametrize("name", ["x.candump", "capture", "x.LOG.txt"])
+def test_candump_recognised_by_content_whatever_the_name(tmp_path: Path, name: str) -> None:
+    sent = messages()
+    write_candump_l(tmp_path / name, sent)
+    assert log_format(tmp_path / name) == "candump-l"
+    same_frames(sent, list(read_log(tmp_path / name)))
+
+
+@pytest.mark.parametrize(("suffix", "fmt"), [(".blf", ".blf"), (".asc", ".asc"), (".trc", ".trc")])
+def test_binary_and_text_formats_recognised_under_another_name(
+    tmp_path: Path, suffix: str, fmt: str
+) -> None:
+    sent = messages()
+    real = tmp_path / f"x{suffix}"
+    with can.Logger(str(real)) as writer:
+        for msg in sent:
+            writer.on_message_received(msg)
+    renamed = tmp_path / "capture.bin"
+    with gzip.open(renamed, "wb") as out:  # compressed, and no .gz in the name
+        out.write(real.read_bytes())
+    assert log_format(renamed) == fmt
+    same_frames(sent, list(read_log(renamed)), tol_s=1e-3)
+
+
+class Pipe:
+    """A standard input that records how many lines were taken from it."""
+
+    def __init__(self, lines: list[str]) -> None:
+        self.lines = iter(lines)
+        self.taken = 0
+
+    def __iter__(self) -> Iterator[str]:
+        return self
+
+    def __next__(self) -> str:
+        line = next(self.lines)
+        self.taken += 1
+        return line
+
+
+def test_standard_input_is_read_as_it_arrives(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    sent = messages()
+    write_candump_l(tmp_path / "x.log", sent)
+    pipe = Pipe((tmp_path / "x.log").read_text().splitlines(keepends=True))
+    monkeypatch.setattr(sys, "stdin", pipe)
+    assert log_format("-") == "candump-l"
+    frames = read_log("-")
+    first = next(frames)
+    assert pipe.taken == 1  # live: one line in, one frame out
+    same_frames(sent, [first, *frames])
+
+
+def test_standard_input_refuses_what_is_not_candump(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(sys, "stdin", io.StringIO("date Mon Dec 1 10:00:00 2025\nbase hex\n"))
+    with pytest.raises(DataError, match="standard input: expected candump text"):
+        read_log("-")
+
+
+def test_truth_csv_given_as_a_log(tmp_path: Path) -> None:
+    truth = tmp_path / "x.truth.csv"
+    truth.write_text("t_s,run_t_s,mass_kg,speed_mps\n1765000000.0,0.0,9000.0,0.0\n")
+    with pytest.raises(DataError, match="is a truth CSV written by vlsd simulate; give the log"):
+        read_log(truth)
+
+
+@pytest.mark.parametrize("stamp", ["nan", "inf", "1e400", "-inf", "1e300"])
+def test_non_finite_or_absurd_timestamps_are_counted_and_dropped(
+    tmp_path: Path, stamp: str
+) -> None:
+    sent = messages()
+    path = tmp_path / "x.log"
+    write_candump_l(path, sent)
+    lines = path.read_text().splitlines(keepends=True)
+    lines[0] = f"({stamp}) can0 18FEF100#0011223344556677 R\n"  # the very first frame
+    lines[5] = f"({stamp}) can0 18FEF100#0011223344556677 R\n"
+    path.write_text("".join(lines))
+    stats: Counter[str] = Counter()
+    got = list(read_log(path, stats))
+    assert stats["bad_timestamps"] == 2
+    same_frames([m for k, m in enumerate(sent) if k not in (0, 5)], got)
+
+
+TRC_WITH_BUS_ERRORS = """\
+;$FILEVERSION=2.1
+;$STARTTIME=45000.5
+;$COLUMNS=N,O,T,B,I,d,R,L,D
+;
+      1         0.100 DT 1 18FEF100 Rx - 8  00 11 22 33 44 55 66 77
+      2         0.200 ER 1 - Rx - 5  00 02 00 00 00
+      3         0.300 DT 1 18FEF100 Rx - 8  00 11 22 33 44 55 66 78
+      4         0.400 ER 1 - Rx - 5  00 02 00 00 00
+      5         0.500 ST 1 - Rx - 4  00 00 00 08
+"""
+
+
+def test_trc_bus_error_records_are_counted_not_logged(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = tmp_path / "x.trc"
+    path.write_text(TRC_WITH_BUS_ERRORS)
+    stats: Counter[str] = Counter()
+    with caplog.at_level(logging.INFO):
+        got = list(read_log(path, stats))
+    assert [bytes(m.data)[-1] for m in got] == [0x77, 0x78]
+    assert stats["bus_errors"] == 3
+    assert not [r for r in caplog.records if r.name.startswith("can.")]
+    assert not logging.getLogger("can.io.trc").filters  # the filter goes with the reader

@@ -1,31 +1,42 @@
-"""Reading CAN logs: one iterator of `can.Message` whatever the file's format.
+"""Reading CAN logs: one iterator of `can.Message` whatever the file's format or name.
 
-Formats, by suffix (optionally compressed, `.gz`, for the text ones):
+The format is recognised by content, never by the name alone (gzip-compressed files too):
 
-    .log / .txt   candump text, told apart by content: `-L` (`(t) can0 18FEF100#0011..`, what
-                  python-can writes), candump's default screen format with or without a
-                  timestamp (`(t) can0 18FEF100 [8] 00 11 ..`, which python-can does not read),
-                  and, by their headers, Vector ASC and PEAK TRC written under these suffixes
-    .asc .blf .trc .mf4 .csv .db   python-can's readers (MF4 needs asammdf)
+    candump -L    `(t) can0 18FEF100#0011..` (what candump -L/-l and python-can write)
+    candump       the default screen format with a timestamp, `(t) can0 18FEF100 [8] 00 11 ..`
+                  (-ta/-tz/-tA; python-can has no reader for it)
+    .asc .trc     Vector ASC (`date`/`base` header) and PEAK TRC (`;` header), text
+    .blf .mf4 .db Vector BLF (`LOGG`), ASAM MDF4 (`MDF     `, needs asammdf), python-can's SQLite
+    .csv          python-can's CSV (`timestamp,arbitration_id,...`)
 
-The two candump variants are parsed here (python-can has no reader for the default format, and
-a plain split is about twice as fast as its `-L` reader, which is the cost that bounds replay).
-A text line that fits no frame pattern is counted in `stats["bad_lines"]` and skipped, never
-raised. A file that cannot be opened or whose format is unknown raises `DataError` (one line);
-a binary reader failing after some frames ends the iteration with `stats["read_errors"]` set and
-a warning logged, so a truncated capture still replays up to where it breaks.
+A file whose content fits none of these is read by its suffix's python-can reader, if it has
+one. The path `-` is standard input, read as it arrives (candump text only), so
+`candump -L can0 | vlsd replay -` runs live.
+
+The candump variants are parsed here (a plain split is about twice as fast as python-can's `-L`
+reader, which is the cost that bounds replay). `stats` counts what is skipped, never raised:
+`bad_lines` (text that fits no frame pattern), `bad_timestamps` (frames whose time is not finite
+or beyond `MAX_ABS_TIMESTAMP_S`, dropped), `bus_errors` (PEAK TRC bus-error and status records,
+which python-can drops) and `read_errors` (a binary reader that broke after some frames: the
+iteration ends there with a warning, so a truncated capture replays up to where it breaks). A
+file that cannot be opened or whose format is unknown raises `DataError` (one line).
 """
 
 from __future__ import annotations
 
 import datetime
 import gzip
+import importlib.util
 import logging
+import math
 import re
+import sys
 from collections import Counter
 from collections.abc import Iterable, Iterator
+from contextlib import ExitStack
+from itertools import chain
 from pathlib import Path
-from typing import Any, TextIO, cast
+from typing import IO, Any, TextIO, cast
 
 import can
 
@@ -41,9 +52,15 @@ PYTHON_CAN_SUFFIXES = (".asc", ".blf", ".trc", ".mf4", ".csv", ".db")
 TEXT_SUFFIXES = (".log", ".txt")
 SUFFIXES = TEXT_SUFFIXES + PYTHON_CAN_SUFFIXES
 SNIFF_LINES = 200  # non-empty lines looked at to tell the text formats apart
+STDIN = "-"
+# Frames stamped further than this from 1970 (about the year 2286) are dropped: no logger writes
+# them, and the pipeline's arithmetic on such times would be meaningless.
+MAX_ABS_TIMESTAMP_S = 1e10
+_GZIP_MAGIC = b"\x1f\x8b"
+_BINARY_MAGIC = ((b"LOGG", ".blf"), (b"MDF     ", ".mf4"), (b"SQLite format 3\x00", ".db"))
 
 # candump -L:  (1622547830.084000) can1 0CF00300#FFFE00FFFFFF00FF R
-_CANDUMP_L = re.compile(r"^\s*\(\s*\d+(?:\.\d*)?\)\s+\S+\s+[0-9A-Fa-f]{1,8}##?[0-9A-Fa-fR]*")
+_CANDUMP_L = re.compile(r"^\s*\(\s*[-+.\w]+\)\s+\S+\s+[0-9A-Fa-f]{1,8}##?[0-9A-Fa-fR]*")
 # candump default, timestamp optional (-ta / -tz / -tA):
 #   (1622547830.084000)  can1  0CF00300   [8]  FF FE 00 FF FF FF 00 FF
 #   can1  0CF00300   [8]  FF FE 00 FF FF FF 00 FF
@@ -54,18 +71,73 @@ _CANDUMP_DEFAULT = re.compile(
 )
 
 
+class _Stdin:
+    """Standard input, its first lines kept once sniffed, so `log_format("-")` and then
+    `read_log("-")` see every line once."""
+
+    def __init__(self) -> None:
+        self.source: object = None  # the sys.stdin these lines came from
+        self.head: list[str] = []
+        self.fmt: str | None = None  # None: sniffed, fits no format
+
+    def sniff(self) -> str:
+        if self.source is not sys.stdin:
+            self.source, self.head, self.fmt = sys.stdin, [], None
+            self.fmt = _sniff_text(STDIN, _peek(sys.stdin, self.head))
+        if self.fmt is None:
+            raise _unknown_text(STDIN)
+        return self.fmt
+
+    def lines(self) -> Iterator[str]:
+        head, self.head = self.head, []
+        return chain(head, sys.stdin)
+
+
+_stdin = _Stdin()
+
+
 def log_format(path: str | Path) -> str:
-    """The reader for `path`: 'candump-l', 'candump-default', or a python-can suffix ('.asc')."""
+    """The reader for `path`, from its content: 'candump-l', 'candump-default', or a python-can
+    suffix ('.asc', '.blf', ...)."""
+    if str(path) == STDIN:
+        fmt = _stdin.sniff()
+        if fmt not in ("candump-l", "candump-default"):
+            raise DataError(
+                f"standard input: expected candump text (candump -L), but got {fmt} "
+                "content; give the file's path instead"
+            )
+        return fmt
     p = Path(path)
-    suffix = _real_suffix(p)
-    if suffix not in SUFFIXES:
-        raise DataError(
-            f"log {path}: expected a suffix among {', '.join(SUFFIXES)} (optionally .gz), "
-            f"but got {suffix or 'none'}"
-        )
-    if suffix in PYTHON_CAN_SUFFIXES:
-        return suffix
-    return _sniff(p)
+    if p.is_dir():
+        raise DataError(f"log {path}: is a directory; expected one log file")
+    if not p.exists():
+        raise DataError(f"log {path}: no such file")
+    try:
+        with open(p, "rb") as f:
+            start = f.read(16)
+            if start.startswith(_GZIP_MAGIC):
+                f.seek(0)
+                with gzip.open(f) as z:
+                    start = z.read(16)
+    except (OSError, EOFError) as exc:  # gzip.BadGzipFile is an OSError
+        raise DataError(f"log {path}: cannot read ({_first_line(exc)})") from None
+    for magic, binary in _BINARY_MAGIC:
+        if start.startswith(magic):
+            return binary
+    try:
+        with _open_text(p) as f:
+            text = _sniff_text(str(path), f)
+    except (OSError, EOFError) as exc:
+        raise DataError(f"log {path}: cannot read ({_first_line(exc)})") from None
+    if text is not None:
+        return text
+    if _real_suffix(p) in PYTHON_CAN_SUFFIXES:
+        return _real_suffix(p)  # its reader says what is wrong
+    raise _unknown_text(str(path))
+
+
+def _first_line(exc: BaseException) -> str:
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
 def _real_suffix(path: Path) -> str:
@@ -77,7 +149,8 @@ def _real_suffix(path: Path) -> str:
 
 
 def _gz(path: Path) -> bool:
-    return path.suffix.lower() == ".gz"
+    with open(path, "rb") as f:
+        return f.read(2) == _GZIP_MAGIC
 
 
 def _open_text(path: Path) -> TextIO:
@@ -89,60 +162,81 @@ def _open_text(path: Path) -> TextIO:
         raise DataError(f"log {path}: cannot open ({exc.strerror or exc})") from None
 
 
-def _sniff(path: Path) -> str:
+def _peek(lines: Iterable[str], kept: list[str]) -> Iterator[str]:
+    """The lines of `lines`, each also appended to `kept`."""
+    for line in lines:
+        kept.append(line)
+        yield line
+
+
+def _sniff_text(name: str, lines: Iterable[str]) -> str | None:
+    """The text format of the first lines, None if they fit none."""
     seen = 0
-    try:
-        with _open_text(path) as f:
-            for line in f:
-                text = line.strip()
-                if not text:
-                    continue
-                if _CANDUMP_L.match(text):
-                    return "candump-l"
-                if _CANDUMP_DEFAULT.match(text):
-                    return "candump-default"
-                if seen == 0 and text.startswith(";$FILEVERSION"):
-                    return ".trc"
-                if text.startswith(("date ", "base hex", "base dec")):
-                    return ".asc"
-                seen += 1
-                if seen >= SNIFF_LINES:
-                    break
-    except (OSError, EOFError, gzip.BadGzipFile) as exc:
-        raise DataError(f"log {path}: cannot read ({exc})") from None
-    raise DataError(
-        f"log {path}: expected candump lines such as '(t) can0 18FEF100#0011..' or "
-        f"'(t) can0 18FEF100 [8] 00 11 ..', but the first {seen} lines match none"
+    for line in lines:
+        text = line.strip()
+        if not text:
+            continue
+        if _CANDUMP_L.match(text):
+            return "candump-l"
+        if _CANDUMP_DEFAULT.match(text):
+            return "candump-default"
+        if seen == 0:
+            if text.startswith(";"):  # PEAK TRC: `;$FILEVERSION=..` or a `;####` banner
+                return ".trc"
+            if text.startswith("timestamp,arbitration_id"):
+                return ".csv"
+            if text.startswith("t_s,") and ",mass_kg," in text:
+                raise DataError(
+                    f"log {name}: is a truth CSV written by vlsd simulate; give the log beside it"
+                )
+        if text.startswith(("date ", "base hex", "base dec")):
+            return ".asc"
+        seen += 1
+        if seen >= SNIFF_LINES:
+            break
+    return None
+
+
+def _unknown_text(name: str) -> DataError:
+    where = "standard input" if name == STDIN else f"log {name}"
+    return DataError(
+        f"{where}: expected a CAN log (candump lines such as '(t) can0 18FEF100#0011..', ASC, "
+        f"BLF, TRC, MF4, CSV), but its first lines match none"
     )
 
 
 def read_log(path: str | Path, stats: Counter[str] | None = None) -> Iterator[can.Message]:
-    """The frames of a log file in file order. `stats` (if given) counts `frames`, `bad_lines`
-    (text lines that fit no frame pattern) and `read_errors` (a reader that broke mid-file)."""
-    p = Path(path)
-    fmt = log_format(p)  # raises before the first frame is asked for
-    if not p.is_file():
-        raise DataError(f"log {path}: no such file")
+    """The frames of a log file (`-`: standard input) in file order. `stats` (if given) counts
+    `frames` and what was skipped (see the module's notes)."""
+    fmt = log_format(path)  # raises before the first frame is asked for
+    if fmt == ".mf4" and importlib.util.find_spec("asammdf") is None:
+        raise DataError(f"log {path}: reading MF4 needs asammdf: pip install 'vlsd[mf4]'")
     counts: Counter[str] = stats if stats is not None else Counter()
-    return _frames(p, fmt, counts)
+    return _frames(str(path), fmt, counts)
 
 
-def _frames(path: Path, fmt: str, counts: Counter[str]) -> Iterator[can.Message]:
-    if fmt == "candump-l":
-        source: Iterable[can.Message] = _read_candump_l(path, counts)
-    elif fmt == "candump-default":
-        source = _read_candump_default(path, counts)
+def _frames(path: str, fmt: str, counts: Counter[str]) -> Iterator[can.Message]:
+    if fmt in ("candump-l", "candump-default"):
+        read = _read_candump_l if fmt == "candump-l" else _read_candump_default
+        if path == STDIN:
+            source: Iterable[can.Message] = read(_stdin.lines(), counts)
+        else:
+            source = _from_text_file(Path(path), read, counts)
     else:
-        source = _python_can(path, fmt)
+        source = _python_can(Path(path), fmt, counts)
     n = 0
     try:
         for msg in source:
+            t_s = msg.timestamp
+            if not (math.isfinite(t_s) and abs(t_s) <= MAX_ABS_TIMESTAMP_S):
+                counts["bad_timestamps"] += 1
+                continue
             n += 1
             yield msg
     except DataError:
         raise
     except Exception as exc:  # python-can's readers raise many kinds on broken files
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        reason = _first_line(exc)
         if n == 0:
             raise DataError(f"log {path}: not readable as {fmt} ({reason})") from None
         counts["read_errors"] += 1
@@ -151,16 +245,55 @@ def _frames(path: Path, fmt: str, counts: Counter[str]) -> Iterator[can.Message]
         counts["frames"] += n
 
 
-def _python_can(path: Path, fmt: str) -> Iterator[can.Message]:
+def _from_text_file(path: Path, read: Any, counts: Counter[str]) -> Iterator[can.Message]:
+    with _open_text(path) as f:
+        yield from read(f, counts)
+
+
+class _TrcRecords(logging.Filter):
+    """python-can's TRC reader logs one INFO line per record it drops (bus errors, status and
+    error-counter changes): count them in `bus_errors` instead, and its unparsable lines in
+    `bad_lines`."""
+
+    def __init__(self, counts: Counter[str]) -> None:
+        super().__init__()
+        self.counts = counts
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = str(record.msg)
+        if text.startswith(("TRCReader: Unsupported type", "TRCReader: Dropping bus info")):
+            self.counts["bus_errors"] += 1
+            return False
+        if text.startswith("TRCReader: Failed to parse"):
+            self.counts["bad_lines"] += 1
+            return False
+        return not text.startswith("TRCReader: No file version")
+
+
+_READERS: dict[str, Any] = {
+    ".asc": can.ASCReader,
+    ".trc": can.TRCReader,
+    ".csv": can.CSVReader,
+    ".blf": can.BLFReader,
+    ".mf4": can.MF4Reader,
+    ".db": can.SqliteReader,
+}
+
+
+def _python_can(path: Path, fmt: str, counts: Counter[str]) -> Iterator[can.Message]:
     # ASC: absolute times from the header's date, so a simulated log lines up with its truth.
     kwargs: dict[str, Any] = {"relative_timestamp": False} if fmt == ".asc" else {}
-    reader: can.io.generic.MessageReader
-    if fmt in (".asc", ".trc") and (_gz(path) or _real_suffix(path) in TEXT_SUFFIXES):
-        opened = _open_text(path)
-        reader = (can.ASCReader if fmt == ".asc" else can.TRCReader)(opened, **kwargs)
-    else:  # by suffix, .gz included
-        reader = can.LogReader(str(path), **kwargs)
-    with reader:
+    trc_logger = logging.getLogger("can.io.trc")
+    records = _TrcRecords(counts)
+    with ExitStack() as stack:
+        source: str | IO[Any] = str(path)
+        if fmt in (".asc", ".trc", ".csv"):
+            source = stack.enter_context(_open_text(path))
+        elif fmt != ".db" and _gz(path):
+            source = cast(IO[bytes], stack.enter_context(gzip.open(path, "rb")))
+        trc_logger.addFilter(records)
+        stack.callback(trc_logger.removeFilter, records)
+        reader = stack.enter_context(_READERS[fmt](source, **kwargs))
         yield from reader
 
 
@@ -197,42 +330,41 @@ def _message(
     )
 
 
-def _read_candump_l(path: Path, counts: Counter[str]) -> Iterator[can.Message]:
+def _read_candump_l(lines: Iterable[str], counts: Counter[str]) -> Iterator[can.Message]:
     """candump -L / -l: `(t) channel id#data [R|T]`, `id#R[dlc]` remote, `id##F data` FD."""
     Message = can.Message
-    with _open_text(path) as f:
-        for line in f:
-            try:
-                close = line.index(")")
-                t_s = float(line[line.index("(") + 1 : close])
-                parts = line[close + 1 :].split()
-                channel, frame = parts[0], parts[1]
-                id_text, sep, payload = frame.partition("#")
-                if not sep or not 1 <= len(id_text) <= 8:
-                    raise ValueError
-                can_id = int(id_text, 16)
-                extended = len(id_text) > 3
-                is_rx = len(parts) < 3 or parts[2] != "T"
-                if payload[:1] == "R":
-                    yield _message(t_s, channel, can_id, extended, b"", remote=True, is_rx=is_rx)
-                elif payload[:1] == "#":
-                    flags = int(payload[1], 16)
-                    data = bytes.fromhex(payload[2:])
-                    yield _message(t_s, channel, can_id, extended, data, False, flags, is_rx)
-                elif can_id & CAN_ERR_FLAG:
-                    yield _message(t_s, channel, can_id, extended, bytes.fromhex(payload))
-                else:  # the common case, kept short: this loop bounds replay's speed
-                    yield Message(
-                        timestamp=t_s,
-                        arbitration_id=can_id,
-                        is_extended_id=extended,
-                        data=bytes.fromhex(payload),
-                        channel=channel,
-                        is_rx=is_rx,
-                    )
-            except (ValueError, IndexError):
-                if line.strip():
-                    counts["bad_lines"] += 1
+    for line in lines:
+        try:
+            close = line.index(")")
+            t_s = float(line[line.index("(") + 1 : close])
+            parts = line[close + 1 :].split()
+            channel, frame = parts[0], parts[1]
+            id_text, sep, payload = frame.partition("#")
+            if not sep or not 1 <= len(id_text) <= 8:
+                raise ValueError
+            can_id = int(id_text, 16)
+            extended = len(id_text) > 3
+            is_rx = len(parts) < 3 or parts[2] != "T"
+            if payload[:1] == "R":
+                yield _message(t_s, channel, can_id, extended, b"", remote=True, is_rx=is_rx)
+            elif payload[:1] == "#":
+                flags = int(payload[1], 16)
+                data = bytes.fromhex(payload[2:])
+                yield _message(t_s, channel, can_id, extended, data, False, flags, is_rx)
+            elif can_id & CAN_ERR_FLAG:
+                yield _message(t_s, channel, can_id, extended, bytes.fromhex(payload))
+            else:  # the common case, kept short: this loop bounds replay's speed
+                yield Message(
+                    timestamp=t_s,
+                    arbitration_id=can_id,
+                    is_extended_id=extended,
+                    data=bytes.fromhex(payload),
+                    channel=channel,
+                    is_rx=is_rx,
+                )
+        except (ValueError, IndexError):
+            if line.strip():
+                counts["bad_lines"] += 1
 
 
 def _timestamp(text: str | None) -> float:
@@ -248,33 +380,32 @@ def _timestamp(text: str | None) -> float:
         return datetime.datetime.fromisoformat(text).timestamp()
 
 
-def _read_candump_default(path: Path, counts: Counter[str]) -> Iterator[can.Message]:
+def _read_candump_default(lines: Iterable[str], counts: Counter[str]) -> Iterator[can.Message]:
     """candump's screen format, `(t)  channel  id  [dlc]  b0 b1 ..` (timestamp required)."""
-    with _open_text(path) as f:
-        for line in f:
-            m = _CANDUMP_DEFAULT.match(line)
-            if m is None:
-                if line.strip():
-                    counts["bad_lines"] += 1
-                continue
-            try:
-                t_s = _timestamp(m.group("ts"))
-            except ValueError:
+    for line in lines:
+        m = _CANDUMP_DEFAULT.match(line)
+        if m is None:
+            if line.strip():
                 counts["bad_lines"] += 1
-                continue
-            id_text = m.group("id")
-            can_id = int(id_text, 16)
-            data_text = m.group("data")
-            remote = data_text == "remote request"
-            data = b"" if remote else bytes.fromhex(data_text)
-            if not remote and len(data) != int(m.group("dlc")):
-                counts["bad_lines"] += 1
-                continue
-            fd = int(m.group("dlc")) > 8
-            msg = _message(
-                t_s, m.group("channel"), can_id, len(id_text) > 3, data, remote, 0 if fd else None
-            )
-            yield msg
+            continue
+        try:
+            t_s = _timestamp(m.group("ts"))
+        except ValueError:
+            counts["bad_lines"] += 1
+            continue
+        id_text = m.group("id")
+        can_id = int(id_text, 16)
+        data_text = m.group("data")
+        remote = data_text == "remote request"
+        data = b"" if remote else bytes.fromhex(data_text)
+        if not remote and len(data) != int(m.group("dlc")):
+            counts["bad_lines"] += 1
+            continue
+        fd = int(m.group("dlc")) > 8
+        msg = _message(
+            t_s, m.group("channel"), can_id, len(id_text) > 3, data, remote, 0 if fd else None
+        )
+        yield msg
 
 
-__all__ = ["SUFFIXES", "log_format", "read_log"]
+__all__ = ["STDIN", "SUFFIXES", "log_format", "read_log"]
