@@ -47,9 +47,16 @@ def test_missing_file_is_no_state(tmp_path: Path, caplog: pytest.LogCaptureFixtu
         b'{"mass_kg": "9000"}',
         b'{"mass_kg": true}',
         b'{"mass_kg": NaN}',
+        b'{"mass_kg": Infinity}',
+        b'{"mass_kg": 1e300}',
+        b'{"mass_kg": 1e400}',
+        b'{"mass_kg": ' + b"9" * 400 + b"}",  # float() overflows
+        b'{"mass_kg": ' + b"9" * 5000 + b"}",  # beyond Python's int digits limit
+        b"[" * 100_000,  # json recursion
+        b'{"mass_kg": 9000.0, "pad": "' + b"x" * 70_000 + b'"}',  # over MAX_STATE_BYTES
     ],
 )
-def test_corrupt_file_is_no_state_with_a_warning(
+def test_unusable_file_is_set_aside_with_a_warning(
     tmp_path: Path, caplog: pytest.LogCaptureFixture, content: bytes
 ) -> None:
     path = tmp_path / "state.json"
@@ -57,7 +64,22 @@ def test_corrupt_file_is_no_state_with_a_warning(
     with caplog.at_level(logging.WARNING, logger="vlsd.statefile"):
         assert load_state(path) is None
     assert len(caplog.records) == 1
-    assert str(path) in caplog.records[0].getMessage()
+    message = caplog.records[0].getMessage()
+    assert str(path) in message and "moved to state.json.bad" in message
+    assert len(message) < 300 and "\n" not in message
+    assert not path.exists() and (tmp_path / "state.json.bad").read_bytes() == content
+    assert load_state(path) is None  # the next start: no state, quietly
+
+
+def test_stale_temp_files_are_removed_at_load(tmp_path: Path) -> None:
+    path = tmp_path / "state.json"
+    save_state(path, STATE)
+    stale = tmp_path / ".state.json.k2j4x9.tmp"  # what save_state's mkstemp names
+    stale.write_text('{"mass_kg": 1')
+    other = tmp_path / ".other.json.k2j4x9.tmp"
+    other.write_text("kept")
+    assert held_mass_kg(load_state(path)) == STATE["mass_kg"]
+    assert sorted(os.listdir(tmp_path)) == [".other.json.k2j4x9.tmp", "state.json"]
 
 
 def test_unreadable_path_is_no_state(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
