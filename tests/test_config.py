@@ -11,6 +11,7 @@ import yaml
 from vlsd.cli import main
 from vlsd.config import (
     DEFAULT_STATE_FILE,
+    MAX_CONFIG_BYTES,
     DaemonConfig,
     config_keys,
     load_config,
@@ -161,6 +162,9 @@ BAD = [
     ("aggregation: {loading_stop: 60}", "aggregation.loading_stop: expected one of"),
     ("verbose: true", "verbose: expected one of bus, j1939, truck"),
     ("- bus\n- truck\n", "config: expected a mapping of keys at the top level, but got a list"),
+    ("? [a, b]\n: 1\n", "config: expected a name as each key, but got a list on line 1"),
+    ("bus:\n  ? {x: 1}\n  : 2\n", "expected a name as each key, but got a mapping on line 2"),
+    ("[" * 100_000, "expected YAML, but got nesting too deep"),
     (
         "bus: {channel: a}\nbus: {channel: b}\n",
         "config: bus: expected each key once, but got it again on line 2",
@@ -217,3 +221,18 @@ def test_cli_missing_file_and_bad_override(
     assert main(["run", "--interface", "nosuchbus", "--state-file", "none"]) == EX_CONFIG
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "bus.interface: expected one of" in err[0]
+
+
+@pytest.mark.parametrize("kind", ["dev_zero", "huge_file"])
+def test_a_config_beyond_its_size_bound_is_refused_unread(tmp_path: Path, kind: str) -> None:
+    path = tmp_path / "vlsd.yaml"
+    if kind == "dev_zero":
+        path.symlink_to("/dev/zero")  # endless: reading it all would never end
+    else:
+        with open(path, "wb") as f:  # sparse, 100 MB
+            f.truncate(100 * 1024 * 1024)
+    with pytest.raises(
+        ConfigError,
+        match=f"expected a configuration file of at most {MAX_CONFIG_BYTES // 1024} KiB",
+    ):
+        load_config(path)

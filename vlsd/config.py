@@ -27,6 +27,7 @@ from vlsd.j1939.name import _LAYOUT, Name
 from vlsd.pipeline.config import ACCEL_SOURCES, PipelineConfig
 
 DEFAULT_STATE_FILE = "/var/lib/vlsd/state.json"
+MAX_CONFIG_BYTES = 256 * 1024  # a configuration is a few kilobytes (systemd/vlsd.yaml: about 4)
 DEFAULT_MODEL = "N4.npz"  # packaged under vlsd/models/
 LOG_LEVELS = ("debug", "info", "warning", "error")
 # Groups whose sender can be pinned to one source address (truck.sources).
@@ -365,6 +366,11 @@ def _mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode) -> dict[object, o
     seen: set[object] = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node)
+        if isinstance(key, list | dict):
+            line = key_node.start_mark.line + 1
+            raise ConfigError(
+                f"config: expected a name as each key, but got {_show(key)} on line {line}"
+            )
         if key in seen:
             mark = key_node.start_mark
             raise ConfigError(
@@ -385,16 +391,26 @@ def config_keys() -> list[str]:
 
 
 def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
-    """Read and check the configuration file."""
+    """Read and check the configuration file (at most MAX_CONFIG_BYTES are read, so a path to
+    /dev/zero or a huge file is refused at once)."""
     try:
-        with open(path, encoding="utf-8") as f:
-            text = f.read()
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as exc:
         raise ConfigError(f"config: cannot read {path}: {exc.strerror or exc}") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(
+            f"config: {path}: expected a configuration file of at most {MAX_CONFIG_BYTES // 1024}"
+            " KiB, but it is larger"
+        )
+    try:
+        text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError(f"config: {path}: expected UTF-8 text, but got {exc.reason}") from None
     try:
         data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except RecursionError:
+        raise ConfigError(f"config: {path}: expected YAML, but got nesting too deep") from None
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark
         where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark else ""
