@@ -16,7 +16,8 @@ import time
 
 import numpy as np
 
-from vlsd.train import TrainConfig, toy, train
+from vlsd.cli.train import add_training_options, train_config
+from vlsd.train import toy, train
 
 
 def main() -> None:
@@ -24,31 +25,21 @@ def main() -> None:
     parser.add_argument("--n-train", type=int, default=3500)
     parser.add_argument("--n-val", type=int, default=500)
     parser.add_argument("--window-len", type=int, default=100)
-    parser.add_argument("--epochs", type=int, default=20)
-    parser.add_argument("--batch-size", type=int, default=128)
-    parser.add_argument("--lr", type=float, default=0.0025)
-    parser.add_argument("--dropout", type=float, default=0.5)
-    parser.add_argument("--lr-drop-every", type=int, default=None)
-    parser.add_argument("--lr-drop-factor", type=float, default=0.1)
-    parser.add_argument("--clip-mode", default="per_parameter", choices=["per_parameter", "global"])
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--seed", type=int, default=0)
+    add_training_options(
+        parser,
+        epochs=20,
+        batch_size=128,
+        dropout=0.5,
+        lr_drop_every=0,
+        lr_drop_factor=0.1,
+        threads=1,
+    )
     parser.add_argument("--json", default="out/bench-training.json")
     args = parser.parse_args()
 
     x_train, y_train = toy.make_windows(args.n_train, window_len=args.window_len, seed=1)
     x_val, y_val = toy.make_windows(args.n_val, window_len=args.window_len, seed=2)
-    config = TrainConfig(
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        dropout=args.dropout,
-        lr_drop_every=args.lr_drop_every,
-        lr_drop_factor=args.lr_drop_factor,
-        grad_clip_mode=args.clip_mode,
-        threads=args.threads,
-        seed=args.seed,
-    )
+    config = train_config(args)
     t0, cpu0 = time.monotonic(), time.process_time()
     result = train(
         x_train, y_train, x_val, y_val, config, toy.toy_metadata(args.window_len), progress=True

@@ -7,7 +7,8 @@ import pytest
 
 from vlsd.sim.cycle import TEST_SEGMENT_S, TEST_WINDOWS, tailored_wltc
 from vlsd.sim.drivers import Manoeuvre, SpeedTraceFollower, training_grid
-from vlsd.sim.truck import REFERENCE_TRUCK, Truck
+from vlsd.sim.truck import Truck
+from vlsd.truck import REFERENCE_TRUCK
 
 DT = 0.01
 

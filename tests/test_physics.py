@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from vlsd.sim.truck import REFERENCE_TRUCK, Truck, TruckParams
+from vlsd.sim.truck import Truck
+from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
 P = REFERENCE_TRUCK
 G = 9.81

@@ -12,7 +12,7 @@ from vlsd.pipeline import FEATURES, PipelineConfig
 from vlsd.rls import SCALAR_BELOW, RlsMassEstimator, butterworth2
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.scenario import ManoeuvreRun, RunSpec
-from vlsd.sim.truck import REFERENCE_TRUCK
+from vlsd.truck import REFERENCE_TRUCK
 
 P = REFERENCE_TRUCK
 DT = 0.1

@@ -26,7 +26,7 @@ from vlsd.sim.drivers import GRID_INITIAL_SPEEDS_KMH, Manoeuvre, training_grid
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.scenario import Run, RunSpec
 from vlsd.sim.traffic import Frame
-from vlsd.sim.truck import REFERENCE_TRUCK
+from vlsd.truck import REFERENCE_TRUCK
 
 CURB_KG = REFERENCE_TRUCK.curb_mass_kg
 VALIDATION_EVERY = 8  # 1 run in 8 -> 495 of 3,960, as in the paper
@@ -101,7 +101,8 @@ def _source_digest() -> str:
     their syntax tree, so comments and formatting do not invalidate a cache."""
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    parts = [root / "dataset.py", root / "data" / "vlsd.dbc", root / "data" / "wltc_class2.csv"]
+    parts = [root / "dataset.py", root / "truck.py", root / "data" / "vlsd.dbc"]
+    parts.append(root / "data" / "wltc_class2.csv")
     parts += [root / "j1939" / f for f in ("codec.py", "ids.py", "signals.py", "tp.py", "name.py")]
     for sub in ("sim", "pipeline"):
         parts.extend(sorted((root / sub).glob("*.py")))

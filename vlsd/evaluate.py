@@ -26,7 +26,7 @@ from vlsd.progress import Progress
 from vlsd.rls import RlsMassEstimator
 from vlsd.sim.cycle import TEST_WINDOWS
 from vlsd.sim.scenario import CycleRun, RunSpec
-from vlsd.sim.truck import REFERENCE_TRUCK
+from vlsd.truck import REFERENCE_TRUCK
 
 TEST_MASSES = tuple(REFERENCE_TRUCK.curb_mass_kg + 200.0 * k for k in range(21))
 FLAGGED = ("braking", "speed_low", "speed_high")

@@ -73,11 +73,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from vlsd.pipeline.config import FEATURES
-from vlsd.sim.truck import REFERENCE_TRUCK, RPM_TO_RADS, TruckParams
+from vlsd.truck import REFERENCE_TRUCK, RPM_TO_RADS, TruckParams
 
 REQUIRED_FEATURES = ("speed_mps", "engine_speed_rpm", "engine_torque_nm", "accel_mps2")
 ACCEL_FROM = ("speed", "signal")
@@ -102,13 +103,131 @@ def butterworth2(cutoff_hz: float, sample_rate_hz: float) -> tuple[np.ndarray, n
 _REST = (0.0, 0.0)
 
 
+@dataclass(frozen=True)
+class RlsConfig:
+    """The estimator's settings, checked; `RlsMassEstimator`'s keyword arguments (see there)."""
+
+    forgetting: float
+    initial_mass_kg: float
+    initial_variance: float
+    gear: int
+    features: tuple[str, ...]
+    min_accel_mps2: float
+    cutoff_hz: float | None
+    accel_from: str
+    noise_n: float
+    sample_rate_hz: float
+    speed_lag_s: float
+
+    def __post_init__(self) -> None:
+        if not 0.5 < self.forgetting <= 1.0:
+            raise ValueError(
+                f"Expected a forgetting factor in (0.5, 1], but got {self.forgetting!r}."
+            )
+        _check_positive("an initial mass", "kg", self.initial_mass_kg)
+        _check_positive("an initial variance", "kg2", self.initial_variance)
+        if not (math.isfinite(self.min_accel_mps2) and self.min_accel_mps2 >= 0.0):
+            raise ValueError(f"Expected min_accel_mps2 >= 0, but got {self.min_accel_mps2!r}.")
+        _check_positive("noise_n", "N", self.noise_n)
+        _check_positive("a sample rate", "Hz", self.sample_rate_hz)
+        dt = 1.0 / self.sample_rate_hz
+        if not (math.isfinite(self.speed_lag_s) and 0.0 <= self.speed_lag_s <= dt):
+            raise ValueError(
+                f"Expected a speed lag in [0, {dt:g}] s (one sample), but got {self.speed_lag_s!r}."
+            )
+        if self.accel_from not in ACCEL_FROM:
+            raise ValueError(
+                f"Expected accel_from one of {', '.join(ACCEL_FROM)}, but got {self.accel_from!r}."
+            )
+        needed = REQUIRED_FEATURES if self.accel_from == "signal" else REQUIRED_FEATURES[:-1]
+        missing = [f for f in needed if f not in self.features]
+        if missing:
+            raise ValueError(
+                f"Expected features including {', '.join(needed)}, "
+                f"but got {self.features} (missing {', '.join(missing)})."
+            )
+
+    def speed_step_weights(self) -> tuple[float, float, float]:
+        """Weights of F_net at rows k, k-1, k-2 matching the speed step v[k] - v[k-1]: its
+        interval's centre lies 0.5 + lag/dt samples back."""
+        c = 0.5 + self.speed_lag_s * self.sample_rate_hz
+        if c <= 1.0:
+            return (1.0 - c, c, 0.0)
+        return (0.0, 2.0 - c, c - 1.0)
+
+
+def _check_positive(what: str, unit: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0.0):
+        raise ValueError(f"Expected {what} > 0 {unit}, but got {value!r}.")
+
+
+@dataclass(frozen=True, eq=False)
+class DrivelineModel:
+    """The method's model of the truck in one gear: the constants of F_traction - F_aero and
+    of mu(m), derived once from a `TruckParams`."""
+
+    params: TruckParams
+    ratio: float
+    eta: float
+    gf_over_r: float
+    k_aero: float
+    m_rot: float
+    g: float
+    # mu(m) = mu_ref * (m / m_ref) ** (beta - 1): exact for VECTO's formula (both axles scale
+    # with the same power of the load).
+    m_ref: float
+    mu_ref: float
+    mu_exp: float
+    m_lo: float  # clamp for mu's argument only
+    m_hi: float
+    rpm: np.ndarray
+    mot: np.ndarray
+    rpm_min: float  # the auxiliaries' torque is taken at idle speed at least
+    aux_w: float
+    ax0: float
+    ax_x1: float
+    ax_y1: float
+    ax_s0: float
+    ax_s1: float
+
+    @classmethod
+    def of(cls, p: TruckParams, gear: int) -> DrivelineModel:
+        if not 1 <= gear <= len(p.gear_ratios):
+            raise ValueError(f"Expected a gear in 1..{len(p.gear_ratios)}, but got {gear!r}.")
+        x, yl = p.axle_loss_input_nm, p.axle_loss_nm
+        return cls(
+            params=p,
+            ratio=p.gear_ratios[gear - 1],
+            eta=p.gear_efficiency[gear - 1],
+            gf_over_r=p.final_drive / p.wheel_radius_m,
+            k_aero=0.5 * p.air_density_kgpm3 * p.cda_m2,
+            m_rot=p.rotating_mass_kg(gear),
+            g=p.gravity_mps2,
+            m_ref=p.curb_mass_kg,
+            mu_ref=p.rolling_resistance_coefficient(p.curb_mass_kg),
+            mu_exp=p.rrc_exponent - 1.0,
+            m_lo=0.5 * p.curb_mass_kg,
+            m_hi=p.max_mass_kg,
+            rpm=np.asarray(p.engine_rpm, dtype=np.float64),
+            mot=np.asarray(p.motoring_torque_nm, dtype=np.float64),
+            rpm_min=p.idle_rpm,
+            aux_w=p.aux_power_w,
+            ax0=yl[0],
+            ax_x1=x[1],
+            ax_y1=yl[1],
+            ax_s0=(yl[1] - yl[0]) / (x[1] - x[0]),
+            ax_s1=(yl[2] - yl[1]) / (x[2] - x[1]),
+        )
+
+
 class RlsMassEstimator:
     """Scalar RLS with exponential forgetting for the mass, one sample (row) at a time.
 
     `update(row)` takes one row in `features` order and returns the current estimate (kg);
     consecutive rows must be consecutive samples at `sample_rate_hz` (call `reset()` at a gap).
     `estimate_window(x)` resets and runs one window; `estimate_windows(xs)` does the same for a
-    stack of windows, vectorised over windows (identical arithmetic).
+    stack of windows, vectorised over windows (identical arithmetic). `config` holds the
+    checked settings, `model` the truck's constants.
     """
 
     def __init__(
@@ -127,88 +246,41 @@ class RlsMassEstimator:
         sample_rate_hz: float = 10.0,
         speed_lag_s: float = 0.05,
     ) -> None:
-        if not 0.5 < forgetting <= 1.0:
-            raise ValueError(f"Expected a forgetting factor in (0.5, 1], but got {forgetting!r}.")
         if initial_mass_kg is None:
             initial_mass_kg = params.curb_mass_kg + 2000.0  # the middle of R4 = curb + 0..4 t
-        if not (math.isfinite(initial_mass_kg) and initial_mass_kg > 0.0):
-            raise ValueError(f"Expected an initial mass > 0 kg, but got {initial_mass_kg!r}.")
-        if not (math.isfinite(initial_variance) and initial_variance > 0.0):
-            raise ValueError(f"Expected an initial variance > 0 kg2, but got {initial_variance!r}.")
-        if not (math.isfinite(min_accel_mps2) and min_accel_mps2 >= 0.0):
-            raise ValueError(f"Expected min_accel_mps2 >= 0, but got {min_accel_mps2!r}.")
-        if not (math.isfinite(noise_n) and noise_n > 0.0):
-            raise ValueError(f"Expected noise_n > 0 N, but got {noise_n!r}.")
-        if not (math.isfinite(sample_rate_hz) and sample_rate_hz > 0.0):
-            raise ValueError(f"Expected a sample rate > 0 Hz, but got {sample_rate_hz!r}.")
-        if not (math.isfinite(speed_lag_s) and 0.0 <= speed_lag_s <= 1.0 / sample_rate_hz):
-            raise ValueError(
-                f"Expected a speed lag in [0, {1.0 / sample_rate_hz:g}] s (one sample), "
-                f"but got {speed_lag_s!r}."
-            )
-        if accel_from not in ACCEL_FROM:
-            raise ValueError(
-                f"Expected accel_from one of {', '.join(ACCEL_FROM)}, but got {accel_from!r}."
-            )
         gear = params.top_gear if gear is None else gear
-        if not 1 <= gear <= len(params.gear_ratios):
-            raise ValueError(f"Expected a gear in 1..{len(params.gear_ratios)}, but got {gear!r}.")
-        names = tuple(features)
-        needed = REQUIRED_FEATURES if accel_from == "signal" else REQUIRED_FEATURES[:-1]
-        missing = [f for f in needed if f not in names]
-        if missing:
-            raise ValueError(
-                f"Expected features including {', '.join(needed)}, "
-                f"but got {names} (missing {', '.join(missing)})."
-            )
+        self.model = DrivelineModel.of(params, gear)
+        self.config = config = RlsConfig(
+            forgetting=float(forgetting),
+            initial_mass_kg=float(initial_mass_kg),
+            initial_variance=float(initial_variance),
+            gear=gear,
+            features=tuple(features),
+            min_accel_mps2=float(min_accel_mps2),
+            cutoff_hz=cutoff_hz,
+            accel_from=accel_from,
+            noise_n=float(noise_n),
+            sample_rate_hz=float(sample_rate_hz),
+            speed_lag_s=float(speed_lag_s),
+        )
         self.params = params
-        self.forgetting = float(forgetting)
-        self.initial_mass_kg = float(initial_mass_kg)
-        self.initial_variance = float(initial_variance)
+        self.forgetting = config.forgetting
+        self.initial_mass_kg = config.initial_mass_kg
+        self.initial_variance = config.initial_variance
         self.gear = gear
-        self.features = names
-        self.min_accel_mps2 = float(min_accel_mps2)
+        self.features = names = config.features
+        self.min_accel_mps2 = config.min_accel_mps2
         self.cutoff_hz = cutoff_hz
         self.accel_from = accel_from
-        self.noise_n = float(noise_n)
-        self.sample_rate_hz = float(sample_rate_hz)
-        self.speed_lag_s = float(speed_lag_s)
-        # Weights of F_net at rows k, k-1, k-2 matching the speed step v[k] - v[k-1]: its
-        # interval's centre lies 0.5 + lag/dt samples back.
-        c = 0.5 + self.speed_lag_s * self.sample_rate_hz
-        if c <= 1.0:
-            self._wf = (1.0 - c, c, 0.0)
-        else:
-            self._wf = (0.0, 2.0 - c, c - 1.0)
+        self.noise_n = config.noise_n
+        self.sample_rate_hz = config.sample_rate_hz
+        self.speed_lag_s = config.speed_lag_s
+        self._wf = config.speed_step_weights()
         self._i_speed = names.index("speed_mps")
         self._i_accel = names.index("accel_mps2") if "accel_mps2" in names else -1
         self._i_rpm = names.index("engine_speed_rpm")
         self._i_torque = names.index("engine_torque_nm")
-        # -- the method's model of the truck
-        p = params
         self._dt = 1.0 / self.sample_rate_hz
-        self._ratio = p.gear_ratios[gear - 1]
-        self._eta = p.gear_efficiency[gear - 1]
-        self._gf_over_r = p.final_drive / p.wheel_radius_m
-        self._k_aero = 0.5 * p.air_density_kgpm3 * p.cda_m2
-        self._m_rot = p.rotating_mass_kg(gear)
-        self._g = p.gravity_mps2
-        # mu(m) = mu_ref * (m / m_ref) ** (beta - 1): exact for VECTO's formula (both axles
-        # scale with the same power of the load).
-        self._m_ref = p.curb_mass_kg
-        self._mu_ref = p.rolling_resistance_coefficient(self._m_ref)
-        self._mu_exp = p.rrc_exponent - 1.0
-        self._m_lo = 0.5 * p.curb_mass_kg  # clamp for mu's argument only
-        self._m_hi = p.max_mass_kg
-        self._rpm = np.asarray(p.engine_rpm, dtype=np.float64)
-        self._mot = np.asarray(p.motoring_torque_nm, dtype=np.float64)
-        self._motoring_torque = p.motoring_torque  # the scalar twin of np.interp above
-        self._rpm_min = p.idle_rpm  # the auxiliaries' torque is taken at idle speed at least
-        self._aux_w = p.aux_power_w
-        x, yl = p.axle_loss_input_nm, p.axle_loss_nm
-        self._ax0, self._ax_x1, self._ax_y1 = yl[0], x[1], yl[1]
-        self._ax_s0 = (yl[1] - yl[0]) / (x[1] - x[0])
-        self._ax_s1 = (yl[2] - yl[1]) / (x[2] - x[1])
         if cutoff_hz is None:
             self._b: tuple[float, float, float] | None = None
             self._a = (1.0, 0.0, 0.0)
@@ -227,37 +299,34 @@ class RlsMassEstimator:
     ) -> np.ndarray:
         """F_traction - F_aero (N) from reported speed, engine speed and indicated torque
         (arrays of one shape; the vectorised twin of `_net_force_scalar`)."""
+        k = self.model
         speed = np.asarray(speed_mps, dtype=np.float64)
         rpm_a = np.asarray(rpm, dtype=np.float64)
-        t_net = np.asarray(torque_nm, dtype=np.float64) + np.interp(rpm_a, self._rpm, self._mot)
-        w = np.maximum(rpm_a, self._rpm_min) * RPM_TO_RADS
-        t_cl = t_net - self._aux_w / w
-        t_prop = np.where(
-            t_cl > 0.0, t_cl * self._ratio * self._eta, t_cl * self._ratio / self._eta
-        )
+        t_net = np.asarray(torque_nm, dtype=np.float64) + np.interp(rpm_a, k.rpm, k.mot)
+        w = np.maximum(rpm_a, k.rpm_min) * RPM_TO_RADS
+        t_cl = t_net - k.aux_w / w
+        t_prop = np.where(t_cl > 0.0, t_cl * k.ratio * k.eta, t_cl * k.ratio / k.eta)
         t_abs = np.abs(t_prop)
         loss = np.where(
-            t_abs < self._ax_x1,
-            self._ax0 + self._ax_s0 * t_abs,
-            self._ax_y1 + self._ax_s1 * (t_abs - self._ax_x1),
+            t_abs < k.ax_x1,
+            k.ax0 + k.ax_s0 * t_abs,
+            k.ax_y1 + k.ax_s1 * (t_abs - k.ax_x1),
         )
-        return np.asarray((t_prop - loss) * self._gf_over_r - self._k_aero * speed * np.abs(speed))
+        return np.asarray((t_prop - loss) * k.gf_over_r - k.k_aero * speed * np.abs(speed))
 
     def _net_force_scalar(self, speed: float, rpm: float, torque_nm: float) -> float:
-        t_net = torque_nm + self._motoring_torque(rpm)
-        w = max(rpm, self._rpm_min) * RPM_TO_RADS
-        t_cl = t_net - self._aux_w / w
-        t_prop = t_cl * self._ratio * self._eta if t_cl > 0.0 else t_cl * self._ratio / self._eta
-        t_abs = abs(t_prop)
-        if t_abs < self._ax_x1:
-            loss = self._ax0 + self._ax_s0 * t_abs
-        else:
-            loss = self._ax_y1 + self._ax_s1 * (t_abs - self._ax_x1)
-        return (t_prop - loss) * self._gf_over_r - self._k_aero * speed * abs(speed)
+        k = self.model
+        t_net = torque_nm + k.params.motoring_torque(rpm)
+        w = max(rpm, k.rpm_min) * RPM_TO_RADS
+        t_cl = t_net - k.aux_w / w
+        t_prop = t_cl * k.ratio * k.eta if t_cl > 0.0 else t_cl * k.ratio / k.eta
+        loss = k.params.axle_loss(t_prop)
+        return (t_prop - loss) * k.gf_over_r - k.k_aero * speed * abs(speed)
 
     def rolling_coefficient(self, mass_kg: np.ndarray | float) -> np.ndarray:
-        m = np.clip(np.asarray(mass_kg, dtype=np.float64), self._m_lo, self._m_hi)
-        return np.asarray(self._mu_ref * (m / self._m_ref) ** self._mu_exp)
+        k = self.model
+        m = np.clip(np.asarray(mass_kg, dtype=np.float64), k.m_lo, k.m_hi)
+        return np.asarray(k.mu_ref * (m / k.m_ref) ** k.mu_exp)
 
     # -- state
     def reset(self) -> None:
@@ -313,9 +382,10 @@ class RlsMassEstimator:
         s_f, self._zs = self._filter(1.0, self._zs)
         if abs(a_f) < self.min_accel_mps2:
             return self.mass_kg
-        m = min(max(self.mass_kg, self._m_lo), self._m_hi)
-        phi = a_f + s_f * self._g * self._mu_ref * (m / self._m_ref) ** self._mu_exp
-        y = f_f - self._m_rot * a_f
+        k = self.model
+        m = min(max(self.mass_kg, k.m_lo), k.m_hi)
+        phi = a_f + s_f * k.g * k.mu_ref * (m / k.m_ref) ** k.mu_exp
+        y = f_f - k.m_rot * a_f
         p = self.variance / self.forgetting
         gain = p * phi / (self._r + phi * phi * p)
         self.mass_kg += gain * (y - phi * self.mass_kg)
@@ -383,15 +453,17 @@ class RlsMassEstimator:
         theta = np.full(n, self.initial_mass_kg)
         p_var = np.full(n, self.initial_variance)
         used = np.zeros(n, dtype=np.int64)
-        g, lam, r, m_rot = self._g, self.forgetting, self._r, self._m_rot
-        g_mu = g * self._mu_ref
+        model = self.model
+        g, lam, r, m_rot = model.g, self.forgetting, self._r, model.m_rot
+        g_mu = g * model.mu_ref
+        m_lo, m_hi, m_ref, mu_exp = model.m_lo, model.m_hi, model.m_ref, model.mu_exp
         for k in range(a_f.shape[1]):
             a = a_f[:, k]
             use = np.abs(a) >= self.min_accel_mps2
             if not use.any():
                 continue
-            m = np.clip(theta, self._m_lo, self._m_hi)
-            phi = a + s_f[k] * g_mu * (m / self._m_ref) ** self._mu_exp
+            m = np.clip(theta, m_lo, m_hi)
+            phi = a + s_f[k] * g_mu * (m / m_ref) ** mu_exp
             y = f_f[:, k] - m_rot * a
             p = np.where(use, p_var / lam, p_var)
             gain = np.where(use, p * phi / (r + phi * phi * p), 0.0)
@@ -425,4 +497,4 @@ class RlsMassEstimator:
         return out
 
 
-__all__ = ["RlsMassEstimator", "butterworth2"]
+__all__ = ["DrivelineModel", "RlsConfig", "RlsMassEstimator", "butterworth2"]

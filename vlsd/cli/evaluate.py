@@ -32,7 +32,7 @@ def _do_evaluate(args: argparse.Namespace) -> int:
     from vlsd.model.file import load_model
     from vlsd.pipeline import PipelineConfig
     from vlsd.rls import RlsMassEstimator
-    from vlsd.sim.truck import REFERENCE_TRUCK
+    from vlsd.truck import REFERENCE_TRUCK
 
     paths = {Path(m).stem: Path(m) for m in args.models} or shipped.available()
     if not paths:

@@ -14,7 +14,8 @@ from vlsd.sim.drivers import Manoeuvre, training_grid
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import open_bus, play, supported_suffix, write_log
 from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, Run, RunSpec
-from vlsd.sim.truck import REFERENCE_TRUCK, Truck
+from vlsd.sim.truck import Truck
+from vlsd.truck import REFERENCE_TRUCK
 
 SCENARIOS = ("cycle", "manoeuvre", "grid")
 

@@ -7,8 +7,12 @@ import argparse
 import shlex
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from vlsd.errors import UsageError, check_writable
+
+if TYPE_CHECKING:
+    from vlsd.train.loop import TrainConfig
 
 # Measured on the R4 grid (README, "Training"): dropout 0.5 as in the paper's Table 1 left the
 # validation RMSE at 387 kg after 60 epochs, dropout 0 at 283 kg; 400 epochs with the learning
@@ -29,20 +33,58 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--range-t", type=float, default=4.0, help="load range in tonnes (R_i)")
     p.add_argument("-o", "--output", required=True, help="model file to write (.npz)")
-    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS)
-    p.add_argument("--batch-size", type=int, default=DEFAULT_BATCH)
-    p.add_argument("--lr", type=float, default=0.0025)
-    p.add_argument("--dropout", type=float, default=DEFAULT_DROPOUT)
-    p.add_argument("--lr-drop-every", type=int, default=DEFAULT_LR_DROP_EVERY,
-                   help="halve the learning rate every N epochs (0: constant)")  # fmt: skip
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--patience", type=int, default=None, help="stop after N epochs w/o gain")
-    p.add_argument("--seed", type=int, default=0)
+    add_training_options(p)
     p.add_argument("--stride", type=int, default=1, help="use every n-th manoeuvre (quick runs)")
     p.add_argument("--accel-source", choices=("vdc2", "accs", "wheel"), default="wheel")
     p.add_argument("--workers", type=int, default=None, help="simulation processes")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_do_train)
+
+
+def add_training_options(
+    p: argparse.ArgumentParser,
+    *,
+    epochs: int = DEFAULT_EPOCHS,
+    batch_size: int = DEFAULT_BATCH,
+    dropout: float = DEFAULT_DROPOUT,
+    lr_drop_every: int = DEFAULT_LR_DROP_EVERY,
+    lr_drop_factor: float = 0.5,
+    threads: int = 2,
+) -> None:
+    """The training loop's options (`train_config` reads them); `vlsd train` and
+    bench/training.py share them, each with its own defaults."""
+    p.add_argument("--epochs", type=int, default=epochs)
+    p.add_argument("--batch-size", type=int, default=batch_size)
+    p.add_argument("--lr", type=float, default=0.0025)
+    p.add_argument("--dropout", type=float, default=dropout)
+    p.add_argument("--lr-drop-every", type=int, default=lr_drop_every,
+                   help="multiply the learning rate by --lr-drop-factor every N epochs "
+                   "(0: constant)")  # fmt: skip
+    p.add_argument("--lr-drop-factor", type=float, default=lr_drop_factor)
+    p.add_argument("--clip-mode", choices=("per_parameter", "global"), default="per_parameter",
+                   help="gradient clipping: each parameter's norm (MATLAB's l2norm) or all "
+                   "together")  # fmt: skip
+    p.add_argument("--threads", type=int, default=threads, help="torch threads")
+    p.add_argument("--patience", type=int, default=None, help="stop after N epochs w/o gain")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def train_config(args: argparse.Namespace) -> TrainConfig:
+    """The `TrainConfig` of options added by `add_training_options`."""
+    from vlsd.train.loop import TrainConfig
+
+    return TrainConfig(
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        dropout=args.dropout,
+        grad_clip_mode=args.clip_mode,
+        seed=args.seed,
+        patience=args.patience,
+        lr_drop_every=args.lr_drop_every or None,
+        lr_drop_factor=args.lr_drop_factor,
+        threads=args.threads,
+    )
 
 
 def _do_train(args: argparse.Namespace) -> int:
@@ -54,8 +96,8 @@ def _do_train(args: argparse.Namespace) -> int:
         ) from None
     from vlsd.dataset import DatasetSpec, build, range_masses
     from vlsd.pipeline import FEATURES, PipelineConfig
-    from vlsd.sim.truck import REFERENCE_TRUCK
-    from vlsd.train.loop import TrainConfig, train
+    from vlsd.train.loop import train
+    from vlsd.truck import REFERENCE_TRUCK
 
     if not 0 < args.range_t <= 10:
         raise UsageError(f"--range-t: expected a load range in (0, 10] t, but got {args.range_t}")
@@ -76,7 +118,7 @@ def _do_train(args: argparse.Namespace) -> int:
         "feature_units": [f.rsplit("_", 1)[-1] for f in FEATURES],
         "mass_range_kg": [masses[0], masses[-1]],
         "truck": {
-            "name": "reference truck (VECTO class 2 rigid 4x2, shared/design/truck.md)",
+            "name": "reference truck (VECTO class 2 rigid 4x2, docs/simulator.md)",
             "curb_mass_kg": REFERENCE_TRUCK.curb_mass_kg,
             "top_gear": REFERENCE_TRUCK.top_gear,
             "reference_torque_nm": REFERENCE_TRUCK.reference_torque_nm,
@@ -93,17 +135,7 @@ def _do_train(args: argparse.Namespace) -> int:
         if Path(sys.argv[0]).name == "vlsd"
         else " ".join(shlex.quote(a) for a in sys.argv),
     }
-    tc = TrainConfig(
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        dropout=args.dropout,
-        seed=args.seed,
-        patience=args.patience,
-        lr_drop_every=args.lr_drop_every or None,
-        lr_drop_factor=0.5,
-        threads=args.threads,
-    )
+    tc = train_config(args)
     result = train(xt, yt, xv, yv, tc, metadata, progress=not args.no_progress)
     result.save(args.output)
     t = result.metadata["training"]

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
 
-from vlsd.sim.truck import TruckParams, TruckState
+from vlsd.sim.truck import TruckState
+from vlsd.truck import TruckParams, interpolate
 
 # The paper's training grid (section 5): 4 initial speeds x 2 initial pedals x 11 final pedals
 # x 5 ramp times = 440 manoeuvres of 10 s, run at each of 9 masses per mass range (3,960 runs).
@@ -128,13 +128,7 @@ class SpeedTraceFollower:
 
     def speed_at(self, t_s: float) -> float:
         """The trace's speed at `t_s` (linear interpolation, held beyond its ends)."""
-        t, v = self._t, self._v
-        if t_s <= t[0]:
-            return v[0]
-        if t_s >= t[-1]:
-            return v[-1]
-        i = bisect_right(t, t_s) - 1
-        return v[i] + (v[i + 1] - v[i]) * (t_s - t[i]) / (t[i + 1] - t[i])
+        return interpolate(self._t, self._v, t_s)
 
     def __call__(self, t_s: float, state: TruckState) -> tuple[float, float]:
         """(pedal, brake) for the truck in `state` at `t_s`."""

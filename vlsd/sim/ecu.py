@@ -12,7 +12,8 @@ import math
 import random
 from dataclasses import dataclass
 
-from vlsd.sim.truck import TruckParams, TruckState
+from vlsd.sim.truck import TruckState
+from vlsd.truck import TruckParams
 
 G = 9.80665
 

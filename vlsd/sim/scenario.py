@@ -14,7 +14,8 @@ from vlsd.sim.cycle import TEST_WINDOWS, SpeedTrace, tailored_wltc
 from vlsd.sim.drivers import Manoeuvre, SpeedTraceFollower
 from vlsd.sim.ecu import Ecus, SensorConfig
 from vlsd.sim.traffic import Frame, Traffic
-from vlsd.sim.truck import REFERENCE_TRUCK, Truck, TruckParams, TruckState
+from vlsd.sim.truck import Truck, TruckState
+from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
 DT_S = 0.01
 TRUTH_EVERY = 10  # truth rows at 10 Hz

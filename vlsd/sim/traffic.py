@@ -47,7 +47,8 @@ class Periodic:
     period_ms: int
 
 
-# Periods as seen on real trucks (shared design notes, j1939.md).
+# Periods: the transmission rates SAE J1939-71 gives for these groups (EEC1's depends on engine
+# speed: 10 ms here; ACCS at 20 ms is assumed).
 SCHEDULE = (
     Periodic("EEC1", ENGINE, 10),
     Periodic("ETC1", TRANSMISSION, 10),

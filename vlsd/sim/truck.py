@@ -1,8 +1,8 @@
 """Longitudinal dynamics of a rigid truck: the seed paper's eqs (1)-(5) with an engine, a clutch
 and an automated 6-speed gearbox.
 
-The reference truck is VECTO's generic "Class 2 rigid truck 4x2" (European Commission / TU Graz,
-EUPL-1.1) at the paper's 6.8 t curb mass; see docs/simulator.md for every parameter's source.
+The truck's parameters are a `vlsd.truck.TruckParams` (default: the reference truck, VECTO's
+generic "Class 2 rigid truck 4x2" at the paper's 6.8 t curb mass; see docs/simulator.md).
 
 Equations (flat road, clutch closed, v > 0)::
 
@@ -33,189 +33,12 @@ from bisect import bisect_right
 from collections.abc import Callable
 from dataclasses import dataclass
 
-RADS_TO_RPM = 60.0 / (2.0 * math.pi)
-RPM_TO_RADS = 2.0 * math.pi / 60.0
+from vlsd.truck import RADS_TO_RPM, RPM_TO_RADS, TruckParams
 
 # Clutch modes.
 LOCKED = 0  # clutch closed: engine speed tied to wheel speed through the gear
 OPEN = 1  # clutch open: shifting, or rolling/standing in neutral; engine on its idle governor
 SLIP = 2  # clutch slipping while moving off
-
-
-@dataclass(frozen=True)
-class TruckParams:
-    """A truck's parameters. Defaults: VECTO's generic Class 2 rigid truck at 6.8 t curb mass.
-
-    Sources (see docs/simulator.md): VECTO generic vehicle data for the engine curves, gearbox,
-    axle, tyres, inertias and auxiliaries; VECTO's physical constants (air density 1.188 kg/m3,
-    rolling-resistance exponent 0.9); the seed paper for the curb mass.
-    """
-
-    # -- masses
-    curb_mass_kg: float = 6800.0
-    max_laden_mass_kg: float = 11990.0
-    max_mass_kg: float = 40000.0  # the largest mass a Truck accepts (plausibility bound)
-    # -- engine (6.87 l, 175 kW at 2,200 rpm)
-    engine_rpm: tuple[float, ...] = (
-        600.0, 800.0, 1000.0, 1200.0, 1400.0, 1600.0,
-        1800.0, 2000.0, 2200.0, 2400.0, 2500.0, 2600.0,
-    )  # fmt: skip
-    full_load_torque_nm: tuple[float, ...] = (
-        478.0, 666.0, 852.0, 956.0, 956.0, 956.0,
-        895.0, 826.0, 760.0, 649.0, 566.0, 0.0,
-    )  # fmt: skip
-    motoring_torque_nm: tuple[float, ...] = (
-        -35.0, -43.0, -49.0, -59.0, -68.0, -77.0,
-        -82.0, -88.0, -99.0, -107.0, -111.0, -116.0,
-    )  # fmt: skip
-    idle_rpm: float = 600.0
-    engine_inertia_kgm2: float = 3.565
-    torque_lag_s: float = 0.15  # first-order lag of the fuelled torque fraction
-    aux_power_w: float = 3500.0
-    reference_torque_nm: float = 956.0  # J1939 SPN 544: the full-load curve's maximum
-    # -- gearbox and axle
-    gear_ratios: tuple[float, ...] = (6.7, 3.8, 2.29, 1.48, 1.0, 0.73)
-    # Assumed (VECTO's generic loss maps are not in our notes): ~2 % loss in the direct gear,
-    # ~4 % in the others.
-    gear_efficiency: tuple[float, ...] = (0.96, 0.96, 0.96, 0.96, 0.98, 0.96)
-    # Gearbox input side (clutch disc, input shaft), lumped with the engine. Assumed.
-    gearbox_inertia_kgm2: float = 0.3
-    final_drive: float = 4.18
-    # Axle torque loss (at the axle's input) against input torque; linear beyond the last point.
-    axle_loss_input_nm: tuple[float, ...] = (0.0, 1990.0, 4919.0)
-    axle_loss_nm: tuple[float, ...] = (38.0, 75.8, 134.0)
-    top_gear: int = 6
-    shift_time_s: float = 2.0
-    # -- wheels and tyres (265/70 R19.5)
-    wheel_radius_m: float = 0.421
-    wheel_inertia_kgm2: float = 6.5  # per wheel
-    wheel_count: int = 6
-    tyre_rrc_front: float = 0.0065  # ISO rolling-resistance coefficients at the ISO load
-    tyre_rrc_rear: float = 0.0075
-    tyre_iso_load_n: float = 20850.0
-    tyres_front: int = 2
-    tyres_rear: int = 4
-    front_axle_share: float = 0.4  # share of the weight on the front axle
-    rrc_exponent: float = 0.9  # VECTO's beta
-    # -- body and environment
-    cda_m2: float = 4.83
-    air_density_kgpm3: float = 1.188
-    gravity_mps2: float = 9.81
-    # -- brakes and speed limiter
-    brake_decel_max_mps2: float = 0.6 * 9.81  # service brake at input 1 (EBS: load-compensated)
-    max_speed_kmh: float = 90.0  # EU speed limiter for trucks over 3.5 t
-    limiter_band_kmh: float = 1.5  # fuelling falls from full to zero over this band
-
-    def __post_init__(self) -> None:
-        n = len(self.engine_rpm)
-        if len(self.full_load_torque_nm) != n or len(self.motoring_torque_nm) != n:
-            raise ValueError(
-                f"Expected full-load and motoring curves with {n} points (one per engine_rpm), "
-                f"but got {len(self.full_load_torque_nm)} and {len(self.motoring_torque_nm)}."
-            )
-        if any(b <= a for a, b in zip(self.engine_rpm, self.engine_rpm[1:], strict=False)):
-            raise ValueError(f"Expected increasing engine_rpm, but got {self.engine_rpm}.")
-        if len(self.gear_efficiency) != len(self.gear_ratios):
-            raise ValueError(
-                f"Expected one gear efficiency per gear ({len(self.gear_ratios)}), "
-                f"but got {len(self.gear_efficiency)}."
-            )
-        if not 1 <= self.top_gear <= len(self.gear_ratios):
-            raise ValueError(
-                f"Expected top_gear in 1..{len(self.gear_ratios)}, but got {self.top_gear}."
-            )
-        if len(self.axle_loss_input_nm) != 3 or len(self.axle_loss_nm) != 3:
-            raise ValueError(
-                "Expected an axle loss table of 3 points, "
-                f"but got {len(self.axle_loss_input_nm)} and {len(self.axle_loss_nm)}."
-            )
-
-    # -- derived quantities (not for the hot loop)
-    def rolling_resistance_coefficient(self, mass_kg: float) -> float:
-        """The truck's combined rolling-resistance coefficient at `mass_kg` (VECTO's formula).
-
-        Each axle's ISO coefficient is scaled by (tyre load / ISO load) ** (beta - 1) and the
-        axles are weighted by their share of the weight.
-        """
-        weight_n = mass_kg * self.gravity_mps2
-        beta = self.rrc_exponent
-        s_f = self.front_axle_share
-        front = s_f * self.tyre_rrc_front
-        front *= (s_f * weight_n / (self.tyres_front * self.tyre_iso_load_n)) ** (beta - 1.0)
-        rear = (1.0 - s_f) * self.tyre_rrc_rear
-        rear *= ((1.0 - s_f) * weight_n / (self.tyres_rear * self.tyre_iso_load_n)) ** (beta - 1.0)
-        return front + rear
-
-    def total_ratio(self, gear: int) -> float:
-        """Engine revolutions per wheel revolution in `gear` (1-based)."""
-        return self.gear_ratios[gear - 1] * self.final_drive
-
-    def rotating_mass_kg(self, gear: int | None) -> float:
-        """Translational equivalent of the rotating inertias; `gear=None`: clutch open."""
-        r2 = self.wheel_radius_m**2
-        wheels = self.wheel_count * self.wheel_inertia_kgm2
-        if gear is None:
-            return wheels / r2
-        j_engine = self.engine_inertia_kgm2 + self.gearbox_inertia_kgm2
-        return (j_engine * self.total_ratio(gear) ** 2 + wheels) / r2
-
-    def engine_rpm_at(self, speed_mps: float, gear: int) -> float:
-        """Engine speed with the clutch closed in `gear` at `speed_mps`."""
-        return speed_mps / self.wheel_radius_m * self.total_ratio(gear) * RADS_TO_RPM
-
-    def full_load_torque(self, rpm: float) -> float:
-        """Full-load net torque at `rpm` (Nm), linearly interpolated, held beyond the ends."""
-        return _interp(self.engine_rpm, self.full_load_torque_nm, rpm)
-
-    def motoring_torque(self, rpm: float) -> float:
-        """Motoring (drag) net torque at `rpm` (Nm, negative)."""
-        return _interp(self.engine_rpm, self.motoring_torque_nm, rpm)
-
-    def axle_loss(self, input_torque_nm: float) -> float:
-        """Axle torque loss (Nm at the axle input) for a given input torque of either sign."""
-        x, y = self.axle_loss_input_nm, self.axle_loss_nm
-        t = abs(input_torque_nm)
-        if t < x[1]:
-            return y[0] + (y[1] - y[0]) / (x[1] - x[0]) * (t - x[0])
-        return y[1] + (y[2] - y[1]) / (x[2] - x[1]) * (t - x[1])
-
-    def drive_force_n(self, gear: int, speed_mps: float, fuel_fraction: float) -> float:
-        """Force at the wheels (N) with the clutch closed, at steady engine speed.
-
-        `fuel_fraction` 0 is fuel cut (engine brake), 1 is the full-load curve. Same equations
-        as `Truck.step`; for drivers and analysis, not for the hot loop.
-        """
-        w = speed_mps / self.wheel_radius_m * self.total_ratio(gear)
-        rpm = w * RADS_TO_RPM
-        t_mot = self.motoring_torque(rpm)
-        t_net = t_mot + fuel_fraction * (self.full_load_torque(rpm) - t_mot)
-        t_clutch = t_net - self.aux_power_w / max(w, 1e-6)
-        g = self.gear_ratios[gear - 1]
-        eta = self.gear_efficiency[gear - 1]
-        t_prop = t_clutch * g * eta if t_clutch > 0.0 else t_clutch * g / eta
-        return (t_prop - self.axle_loss(t_prop)) * self.final_drive / self.wheel_radius_m
-
-    def resistance_n(
-        self, mass_kg: float, speed_mps: float, grade_rad: float = 0.0, wind_mps: float = 0.0
-    ) -> float:
-        """Aerodynamic + rolling + grade resistance (N) at `speed_mps`."""
-        vr = speed_mps + wind_mps
-        aero = 0.5 * self.air_density_kgpm3 * self.cda_m2 * vr * abs(vr)
-        mu = self.rolling_resistance_coefficient(mass_kg)
-        weight = mass_kg * self.gravity_mps2
-        return aero + mu * weight * math.cos(grade_rad) + weight * math.sin(grade_rad)
-
-
-REFERENCE_TRUCK = TruckParams()
-
-
-def _interp(xs: tuple[float, ...], ys: tuple[float, ...], x: float) -> float:
-    if x <= xs[0]:
-        return ys[0]
-    if x >= xs[-1]:
-        return ys[-1]
-    i = bisect_right(xs, x) - 1
-    return ys[i] + (ys[i + 1] - ys[i]) * (x - xs[i]) / (xs[i + 1] - xs[i])
 
 
 @dataclass(slots=True)
@@ -247,6 +70,7 @@ class TruckState:
     driveline_loss_j: float  # gearbox and axle
     aux_j: float
     clutch_loss_j: float  # slip while moving off and engaging
+    wind_mps: float = 0.0  # head wind (positive) or tail wind (negative) during the step
 
 
 class Truck:
@@ -254,7 +78,8 @@ class Truck:
 
     `auto_shift=False` holds the gear (the paper's training manoeuvres run in top gear only).
     `grade(distance_m) -> rad` gives the road's slope (uphill positive); `wind_mps` is a
-    constant headwind (positive) or tailwind (negative).
+    constant headwind (positive) or tailwind (negative), `wind(t_s) -> m/s` a varying one (it
+    replaces `wind_mps`; time since the last `reset`).
     """
 
     # Shift strategy: after an upshift the engine turns at least UPSHIFT_RPM (+ PEDAL term at
@@ -276,6 +101,7 @@ class Truck:
         *,
         grade: Callable[[float], float] | None = None,
         wind_mps: float = 0.0,
+        wind: Callable[[float], float] | None = None,
         auto_shift: bool = True,
     ) -> None:
         if not (params.curb_mass_kg <= mass_kg <= params.max_mass_kg) or math.isnan(mass_kg):
@@ -289,6 +115,7 @@ class Truck:
         self.mass_kg = float(mass_kg)
         self.grade = grade
         self.wind_mps = float(wind_mps)
+        self.wind = wind
         self.auto_shift = auto_shift
         p = params
         n_gears = len(p.gear_ratios)
@@ -449,97 +276,19 @@ class Truck:
         return mot[i] + u * (mot[i + 1] - mot[i]), span[i] + u * (span[i + 1] - span[i])
 
     def _advance(self, dt: float, pedal: float, brake: float) -> TruckState:
+        """One explicit-Euler step: road loads, the driveline's force, the truck's motion, then
+        the energy books and the clutch and gear decisions."""
         v = self._v
         gear = self._gear
         mode = self._mode
-        e = self._e
-        # -- road loads
-        if self.grade is not None:
-            theta = self.grade(self._x)
-            f_roll = self._f_roll * math.cos(theta)
-            f_grade = self._weight * math.sin(theta)
-        else:
-            theta = 0.0
-            f_roll = self._f_roll
-            f_grade = 0.0
-        vr = v + self.wind_mps
-        f_aero = self._k_aero * vr * abs(vr)
+        theta, wind, f_roll, f_grade, f_aero = self._road_loads(v)
         f_brake = brake * self._f_brake_max
-        if v <= 0.0:
-            # Standing: rolling resistance and the brakes only hold, never push back.
-            f_roll = 0.0
-        # -- lagged fuel fraction
         k_lag = dt / self.params.torque_lag_s
-        w = self._w
-        t_clutch_slip = 0.0
         if mode == LOCKED:
-            demand = pedal
-            lim = (self._v_set - v) * self._inv_band
-            if lim < demand:
-                demand = lim if lim > 0.0 else 0.0
-            if w < self._gov_w:
-                # Low-idle governor: fuel rises to full as the engine sags to idle speed.
-                gov = (self._gov_w - w) * self._gov_k
-                if gov > demand:
-                    demand = gov if gov < 1.0 else 1.0
-            fuel = self._fuel + (demand - self._fuel) * k_lag
-            rpm = w * RADS_TO_RPM
-            t_mot, span = self._curves(rpm)
-            t_ind = fuel * span
-            t_net = t_mot + t_ind
-            t_aux = self.params.aux_power_w / w
-            t_cl = t_net - t_aux
-            if t_cl > 0.0:
-                t_prop = t_cl * self._ratio[gear] * self._eta[gear]
-                t_abs = t_prop
-            else:
-                t_prop = t_cl * self._ratio[gear] / self._eta[gear]
-                t_abs = -t_prop
-            if t_abs < self._ax_x1:
-                loss = self._ax0 + self._ax_s0 * t_abs
-            else:
-                loss = self._ax_y1 + self._ax_s1 * (t_abs - self._ax_x1)
-            f_drive = (t_prop - loss) * self._gf_over_r
-            m_x = self._m_locked[gear]
+            drive = self._locked_drive(k_lag, pedal, v, gear)
         else:
-            # Engine on its governor; the truck rolls with the gearbox output and axle only.
-            rpm = w * RADS_TO_RPM
-            t_mot, span = self._curves(rpm)
-            t_aux = self.params.aux_power_w / w
-            if mode == SLIP:
-                w_target = self._idle_w + self.LAUNCH_RPM_PER_PEDAL * RPM_TO_RADS * pedal
-                t_cmd = t_mot + pedal * span - t_aux
-                if t_cmd < 0.0:
-                    t_cmd = 0.0
-                # The clutch closes as the engine comes up to its moving-off speed.
-                rise = w_target - self._idle_w
-                if rise > 1.0 and w < w_target:
-                    t_cmd *= (w - self._idle_w) / rise if w > self._idle_w else 0.0
-                self._clutch_nm += (t_cmd - self._clutch_nm) * k_lag
-                t_clutch_slip = self._clutch_nm
-            elif self._shift_left > 0.0:
-                w_target = v * self._g_over_r[self._target_gear]
-                if w_target < self._idle_w:
-                    w_target = self._idle_w
-            else:
-                w_target = self._idle_w
-            t_dem = t_aux + t_clutch_slip + self._j_engine * (w_target - w) / self.GOVERNOR_S
-            f_dem = (t_dem - t_mot) / span if span > 0.0 else 0.0
-            f_dem = 0.0 if f_dem < 0.0 else (1.0 if f_dem > 1.0 else f_dem)
-            fuel = self._fuel + (f_dem - self._fuel) * k_lag
-            t_ind = fuel * span
-            t_net = t_mot + t_ind
-            t_prop = 0.0
-            if mode == SLIP:
-                t_prop = t_clutch_slip * self._ratio[gear] * self._eta[gear]
-            if t_prop < self._ax_x1:
-                loss = self._ax0 + self._ax_s0 * t_prop
-            else:
-                loss = self._ax_y1 + self._ax_s1 * (t_prop - self._ax_x1)
-            if v <= 0.0 and loss > t_prop:
-                loss = t_prop  # standing: axle friction only holds
-            f_drive = (t_prop - loss) * self._gf_over_r
-            m_x = self._m_open
+            drive = self._open_drive(k_lag, pedal, v, gear, mode)
+        fuel, t_ind, t_mot, t_net, t_aux, t_clutch, f_drive, m_x = drive
         # -- integrate the truck (explicit Euler; works use the trapezoidal distance)
         f_sum = f_drive - f_aero - f_roll - f_grade - f_brake
         if v <= 0.0 and f_sum < 0.0:
@@ -555,30 +304,14 @@ class Truck:
         else:
             a_eff = a
         dx = 0.5 * (v + v_new) * dt
+        e = self._e
         # When the truck stops inside the step the forces did less work than their full value;
         # the difference is booked to the brakes (they hold the truck).
         e[1] += f_brake * dx + m_x * (a - a_eff) * dx
         e[2] += f_aero * dx
         e[3] += f_roll * dx
         e[4] += f_grade * dx
-        if mode == LOCKED:
-            g_over_r = self._g_over_r[gear]
-            e[0] += t_net * g_over_r * dx
-            e[6] += t_aux * g_over_r * dx
-            e[5] += t_cl * g_over_r * dx - f_drive * dx
-            w_new = v_new * g_over_r
-        else:
-            w_dot = (t_net - t_aux - t_clutch_slip) / self._j_engine
-            w_new = w + w_dot * dt
-            w_avg_dt = 0.5 * (w + w_new) * dt
-            e[0] += t_net * w_avg_dt
-            e[6] += t_aux * w_avg_dt
-            if mode == SLIP:
-                g_over_r = self._g_over_r[gear]
-                e[7] += t_clutch_slip * (w_avg_dt - g_over_r * dx)
-                e[5] += t_clutch_slip * g_over_r * dx - f_drive * dx
-            else:
-                e[5] -= f_drive * dx
+        w_new = self._turn_engine(dt, dx, v_new, gear, mode, t_net, t_aux, t_clutch, f_drive)
         self._t += dt
         self._x += dx
         self._v = v_new
@@ -611,7 +344,140 @@ class Truck:
             e[5],
             e[6],
             e[7],
+            wind,
         )
+
+    def _road_loads(self, v: float) -> tuple[float, float, float, float, float]:
+        """(grade angle, head wind, rolling, grade and aerodynamic forces) at the truck's place
+        and time."""
+        if self.grade is not None:
+            theta = self.grade(self._x)
+            f_roll = self._f_roll * math.cos(theta)
+            f_grade = self._weight * math.sin(theta)
+        else:
+            theta = 0.0
+            f_roll = self._f_roll
+            f_grade = 0.0
+        wind = self.wind_mps if self.wind is None else self.wind(self._t)
+        vr = v + wind
+        f_aero = self._k_aero * vr * abs(vr)
+        if v <= 0.0:
+            # Standing: rolling resistance and the brakes only hold, never push back.
+            f_roll = 0.0
+        return theta, wind, f_roll, f_grade, f_aero
+
+    def _axle_loss(self, t_abs: float) -> float:
+        if t_abs < self._ax_x1:
+            return self._ax0 + self._ax_s0 * t_abs
+        return self._ax_y1 + self._ax_s1 * (t_abs - self._ax_x1)
+
+    def _locked_drive(
+        self, k_lag: float, pedal: float, v: float, gear: int
+    ) -> tuple[float, float, float, float, float, float, float, float]:
+        """Clutch closed: the lagged fuel fraction (pedal, speed limiter, low-idle governor) and
+        the force it gives at the wheels. Returns (fuel, indicated, motoring, net, auxiliaries'
+        and clutch torques, drive force, moving mass)."""
+        w = self._w
+        demand = pedal
+        lim = (self._v_set - v) * self._inv_band
+        if lim < demand:
+            demand = lim if lim > 0.0 else 0.0
+        if w < self._gov_w:
+            # Low-idle governor: fuel rises to full as the engine sags to idle speed.
+            gov = (self._gov_w - w) * self._gov_k
+            if gov > demand:
+                demand = gov if gov < 1.0 else 1.0
+        fuel = self._fuel + (demand - self._fuel) * k_lag
+        t_mot, span = self._curves(w * RADS_TO_RPM)
+        t_ind = fuel * span
+        t_net = t_mot + t_ind
+        t_aux = self.params.aux_power_w / w
+        t_cl = t_net - t_aux
+        if t_cl > 0.0:
+            t_prop = t_cl * self._ratio[gear] * self._eta[gear]
+            t_abs = t_prop
+        else:
+            t_prop = t_cl * self._ratio[gear] / self._eta[gear]
+            t_abs = -t_prop
+        f_drive = (t_prop - self._axle_loss(t_abs)) * self._gf_over_r
+        return fuel, t_ind, t_mot, t_net, t_aux, t_cl, f_drive, self._m_locked[gear]
+
+    def _open_drive(
+        self, k_lag: float, pedal: float, v: float, gear: int, mode: int
+    ) -> tuple[float, float, float, float, float, float, float, float]:
+        """Clutch open or slipping: the engine on its governor; the truck rolls with the gearbox
+        output and axle only, plus what a slipping clutch passes. Same return as
+        `_locked_drive`, the clutch torque being the slipping clutch's (0 when open)."""
+        w = self._w
+        t_mot, span = self._curves(w * RADS_TO_RPM)
+        t_aux = self.params.aux_power_w / w
+        t_slip = 0.0
+        if mode == SLIP:
+            w_target = self._idle_w + self.LAUNCH_RPM_PER_PEDAL * RPM_TO_RADS * pedal
+            t_cmd = t_mot + pedal * span - t_aux
+            if t_cmd < 0.0:
+                t_cmd = 0.0
+            # The clutch closes as the engine comes up to its moving-off speed.
+            rise = w_target - self._idle_w
+            if rise > 1.0 and w < w_target:
+                t_cmd *= (w - self._idle_w) / rise if w > self._idle_w else 0.0
+            self._clutch_nm += (t_cmd - self._clutch_nm) * k_lag
+            t_slip = self._clutch_nm
+        elif self._shift_left > 0.0:
+            w_target = v * self._g_over_r[self._target_gear]
+            if w_target < self._idle_w:
+                w_target = self._idle_w
+        else:
+            w_target = self._idle_w
+        t_dem = t_aux + t_slip + self._j_engine * (w_target - w) / self.GOVERNOR_S
+        f_dem = (t_dem - t_mot) / span if span > 0.0 else 0.0
+        f_dem = 0.0 if f_dem < 0.0 else (1.0 if f_dem > 1.0 else f_dem)
+        fuel = self._fuel + (f_dem - self._fuel) * k_lag
+        t_ind = fuel * span
+        t_net = t_mot + t_ind
+        t_prop = 0.0
+        if mode == SLIP:
+            t_prop = t_slip * self._ratio[gear] * self._eta[gear]
+        loss = self._axle_loss(t_prop)
+        if v <= 0.0 and loss > t_prop:
+            loss = t_prop  # standing: axle friction only holds
+        f_drive = (t_prop - loss) * self._gf_over_r
+        return fuel, t_ind, t_mot, t_net, t_aux, t_slip, f_drive, self._m_open
+
+    def _turn_engine(
+        self,
+        dt: float,
+        dx: float,
+        v_new: float,
+        gear: int,
+        mode: int,
+        t_net: float,
+        t_aux: float,
+        t_clutch: float,
+        f_drive: float,
+    ) -> float:
+        """Book the engine's, auxiliaries', driveline's and clutch's work over the step and
+        return the engine speed at its end (tied to the wheels when the clutch is closed)."""
+        e = self._e
+        if mode == LOCKED:
+            g_over_r = self._g_over_r[gear]
+            e[0] += t_net * g_over_r * dx
+            e[6] += t_aux * g_over_r * dx
+            e[5] += t_clutch * g_over_r * dx - f_drive * dx
+            return v_new * g_over_r
+        w = self._w
+        w_dot = (t_net - t_aux - t_clutch) / self._j_engine
+        w_new = w + w_dot * dt
+        w_avg_dt = 0.5 * (w + w_new) * dt
+        e[0] += t_net * w_avg_dt
+        e[6] += t_aux * w_avg_dt
+        if mode == SLIP:
+            g_over_r = self._g_over_r[gear]
+            e[7] += t_clutch * (w_avg_dt - g_over_r * dx)
+            e[5] += t_clutch * g_over_r * dx - f_drive * dx
+        else:
+            e[5] -= f_drive * dx
+        return w_new
 
     def _update_clutch(self, dt: float, pedal: float, v: float) -> None:
         """Clutch and gear decisions after a step: shift, open against stalling, engage."""

@@ -6,7 +6,9 @@ and the training loop can be tested and timed without that pipeline:
 
     (m + m_rot) a = eta * i_total * T_engine / r_wheel - 0.5 rho CdA v^2 - c_rr m g
 
-with the reference truck of /work/shared/design/truck.md (VECTO Class 2 rigid, 6th gear) and
+with the reference truck of `vlsd.truck` (VECTO's generic Class 2 rigid truck, 6th gear; VECTO is
+the European Commission's Vehicle Energy Consumption calculation TOol, whose generic vehicles are
+published with it) simplified to a constant rolling resistance and driveline efficiency, and
 manoeuvres like the seed paper's section 5: 10 s, initial speed 60-95 km/h, the pedal ramping from 0
 or 100 % to a final 0-100 % over 0.5-10 s. Engine torque is pedal-weighted between the motoring
 and full-load curves with a short lag; the sensors add noise.
@@ -16,27 +18,32 @@ from __future__ import annotations
 
 import numpy as np
 
+from vlsd.truck import REFERENCE_TRUCK
+
 FEATURES = ["speed_mps", "accel_mps2", "engine_speed_rpm", "engine_torque_nm", "pedal_pct"]
 FEATURE_UNITS = ["m/s", "m/s^2", "rpm", "N*m", "%"]
 
-# Reference truck (truck.md): VECTO generic Class 2 rigid truck, 6th gear.
-GEAR_RATIO = 0.73 * 4.18
-WHEEL_RADIUS_M = 0.421
+# The reference truck in 6th gear, simplified: one driveline efficiency, a constant rolling
+# resistance (VECTO's load-dependent coefficient at about 8.5 t) and air at 1.2 kg/m3 (ISO 2533
+# standard atmosphere at sea level: 1.225).
+_TRUCK = REFERENCE_TRUCK
+GEAR_RATIO = _TRUCK.total_ratio(6)
+WHEEL_RADIUS_M = _TRUCK.wheel_radius_m
 DRIVELINE_EFFICIENCY = 0.95
-CDA_M2 = 4.83
+CDA_M2 = _TRUCK.cda_m2
 AIR_DENSITY_KG_M3 = 1.2
 ROLLING_RESISTANCE = 0.0074
-G_MPS2 = 9.81
-ENGINE_INERTIA_KG_M2 = 3.565
-WHEEL_INERTIA_KG_M2 = 6 * 6.5
+G_MPS2 = _TRUCK.gravity_mps2
+ENGINE_INERTIA_KG_M2 = _TRUCK.engine_inertia_kgm2
+WHEEL_INERTIA_KG_M2 = _TRUCK.wheel_count * _TRUCK.wheel_inertia_kgm2
 ROTATING_MASS_KG = (
     ENGINE_INERTIA_KG_M2 * (GEAR_RATIO / WHEEL_RADIUS_M) ** 2
     + WHEEL_INERTIA_KG_M2 / WHEEL_RADIUS_M**2
 )
-RPM_POINTS = np.array([600, 800, 1000, 1200, 1400, 1600, 1800, 2000, 2200, 2400, 2500, 2600.0])
-FULL_LOAD_NM = np.array([478, 666, 852, 956, 956, 956, 895, 826, 760, 649, 566, 0.0])
-MOTORING_NM = np.array([-35, -43, -49, -59, -68, -77, -82, -88, -99, -107, -111, -116.0])
-TORQUE_LAG_S = 0.15
+RPM_POINTS = np.array(_TRUCK.engine_rpm)
+FULL_LOAD_NM = np.array(_TRUCK.full_load_torque_nm)
+MOTORING_NM = np.array(_TRUCK.motoring_torque_nm)
+TORQUE_LAG_S = _TRUCK.torque_lag_s
 
 
 def engine_rpm(speed_mps: np.ndarray) -> np.ndarray:
