@@ -48,8 +48,9 @@ def window_ends(frames: Iterator[Frame], config: PipelineConfig) -> list[float]:
     return [w.t_end_s for t, can_id, data in frames for w in pipeline.feed(t, can_id, data)]
 
 
-# A window after every accepted sample; EC1's reference torque given, so no BAM is needed.
-SHORT = {"window_s": 0.2, "hop_s": 0.1, "reference_torque_nm": 1000.0}
+# A window after every accepted sample; acceleration from VDC2 and EC1's reference torque given,
+# so that every signal is there from the first frames.
+SHORT = {"window_s": 0.2, "hop_s": 0.1, "accel_source": "vdc2", "reference_torque_nm": 1000.0}
 RESOLUTION_KMH = 1 / 256  # CCVS1 wheel-based vehicle speed (SPN 84)
 
 
