@@ -259,19 +259,34 @@ frame_st = st.tuples(
 )
 
 
+# Pieces of well-formed BAMs (CM or one of 3 packets) from three senders, so that the noise
+# also opens, completes, replaces and times out sessions.
+bam_piece_st = st.builds(
+    lambda sa, k, dt_s: (*bam_frames(PGN_EC1, payload_of(20), sa=sa)[k][1:], dt_s),
+    st.integers(0, 2),
+    st.integers(0, 3),
+    st.floats(0.0, 1.0),
+)
+
+
 @settings(max_examples=150, deadline=None)
-@given(noise=st.lists(frame_st, max_size=60))
+@given(noise=st.lists(st.one_of(frame_st, bam_piece_st), max_size=60))
 def test_random_frames_never_raise(noise: list[tuple[int, bytes, float]]) -> None:
     rx = BamReassembler()
     t_s = 0.0
+    payloads = 0
     for can_id, data, dt_s in noise:
         t_s += dt_s
         got = rx.feed(can_id, data, t_s)
         if got is not None:
             assert 9 <= len(got.payload) <= 1785
+            payloads += 1
     rx.expire(t_s + 10.0)
     assert rx.open_sessions == 0
-    assert all(v >= 0 for v in rx.counters.values())
+    c = rx.counters
+    assert c["completed"] == payloads
+    # Every session opened ended one way: completed, replaced by a new BAM, or timed out.
+    assert c["bam_started"] == c["completed"] + c["replaced"] + c["timeout"]
 
 
 @settings(max_examples=40, deadline=None)

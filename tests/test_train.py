@@ -47,8 +47,8 @@ def test_best_validation_weights_are_kept(
 ) -> None:
     result = trained
     _, y_train, x_val, y_val = tiny_set
-    assert hasattr(result, "history")
     val = result.history["val_loss"]
+    assert len(val) == len(result.history["train_loss"]) == 40  # one entry per epoch, no patience
     assert result.best_epoch == int(np.argmin(val)) + 1
     meta = result.metadata
     assert meta["normalisation"]["target_min_kg"] == y_train.min()
