@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.resources
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -102,7 +103,8 @@ def test_text_report(files: dict[str, Path], capsys: pytest.CaptureFixture[str])
     assert sum(" window " in line for line in lines) == 21
     assert "windows: 21 accepted, 21 used" in out
     assert lines[-1].startswith("estimate converged")
-    assert "frames/s" in err
+    frames = len(files["log"].read_text().splitlines())
+    assert re.fullmatch(rf"replayed {frames} frames in [0-9.]+ s \([0-9,]+ frames/s\)\n", err)
 
 
 @pytest.mark.parametrize("name", REAL_LOGS)
@@ -138,10 +140,17 @@ def test_real_capture_options_reach_the_pipeline(
     assert code == 0
     summary = json_lines(out)[-1]
     assert summary["reference_torque_source"] == "config"
-    assert max(summary["rejections"], key=summary["rejections"].get) == "not_top_gear"
-    assert summary["reason"].endswith(
-        "not_top_gear 99 %, stale:speed_mps <1 %, stale:accel_mps2 <1 %"
-    )
+    # The reason names the three commonest rejections with their shares of all rejected samples.
+    rejections = summary["rejections"]
+    total = sum(rejections.values())
+    top = sorted(rejections, key=lambda k: (-rejections[k], k))[:3]
+    shares = [100 * rejections[k] / total for k in top]
+    shown = [
+        f"{k} {'<1' if share < 0.5 else round(share)} %"
+        for k, share in zip(top, shares, strict=True)
+    ]
+    assert top[0] == "not_top_gear" and shares[0] > 90
+    assert summary["reason"].endswith("; samples refused for " + ", ".join(shown))
     code, out, _ = replay(capsys, str(path), "--json", "--model", str(wheel))
     assert code == 0 and json_lines(out)[-1]["summary"]  # settings follow the model by default
     args = [
