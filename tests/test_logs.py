@@ -182,12 +182,32 @@ def test_truncated_binary_log_stops_with_a_count(tmp_path: Path) -> None:
 
 
 @pytest.mark.skipif(not (REAL / "css-j1939-stationary-186s.MF4").exists(), reason="no capture")
-def test_real_log_and_mf4_hold_the_same_frames() -> None:
+def test_real_log_and_mf4_hold_the_frames_asammdf_finds_in_the_mf4() -> None:
+    """The shipped .log was converted from the .MF4 by python-can, whose MF4 reader read_log
+    uses: both are checked against the raw CAN_DataFrame records asammdf reads from the file."""
+    import asammdf
+
+    mdf = asammdf.MDF(str(REAL / "css-j1939-stationary-186s.MF4"))
+    raw = {f: mdf.get(f"CAN_DataFrame.{f}") for f in ("ID", "IDE", "DataLength", "DataBytes")}
+    channels = mdf.get("CAN_DataFrame.BusChannel").samples
+    t0 = mdf.start_time.timestamp()
+    records = [
+        can.Message(
+            timestamp=t0 + float(t),
+            arbitration_id=int(can_id),
+            is_extended_id=bool(ide),
+            data=bytes(payload[:length]),
+        )
+        for t, can_id, ide, length, payload in zip(
+            raw["ID"].timestamps, *(raw[f].samples for f in raw), strict=True
+        )
+    ]
     from_log = list(read_log(REAL / "css-j1939-stationary-186s.log"))
     from_mf4 = list(read_log(REAL / "css-j1939-stationary-186s.MF4"))  # upper-case suffix
-    assert len(from_log) == 1815
-    same_frames(from_mf4, from_log)
-    assert {m.channel for m in from_log} == {"can1", "can2"}
+    assert len(records) == 1815
+    same_frames(from_mf4, records)
+    same_frames(from_log, records)
+    assert [m.channel for m in from_log] == [f"can{c}" for c in channels]
 
 
 def write_candump_l(path: Path, sent: list[can.Message]) -> None:
