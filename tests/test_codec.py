@@ -180,6 +180,7 @@ def test_real_captures_decode_without_exception(log: str) -> None:
         pytest.skip(f"{path} not present")
     known = 0
     frames = 0
+    eec1_rpm: list[float | None] = []
     for msg in can.LogReader(str(path)):
         frames += 1
         if msg.is_error_frame or not msg.is_extended_id:
@@ -189,6 +190,7 @@ def test_real_captures_decode_without_exception(log: str) -> None:
         if decoded is not None:
             known += 1
             if decoded.group == "EEC1":
-                rpm = decoded.values["engine_speed_rpm"]
-                assert rpm is None or 0 <= rpm < 3000  # engine not running: 0, never 8191
+                assert msg.data[3:5] == b"\x00\x00"  # SPN 190 raw 0: the engine is off
+                eec1_rpm.append(decoded.values["engine_speed_rpm"])
     assert frames > 1000 and known > 100
+    assert len(eec1_rpm) > 500 and set(eec1_rpm) == {0.0}  # 0 rpm, not "not available"
