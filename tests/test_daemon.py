@@ -244,9 +244,27 @@ def test_bus_failures_end_the_process_with_ioerr(
     assert Daemon(cfg, bus=BrokenBus()).run() == EX_IOERR
     monkeypatch.setattr(daemon_module, "SEND_FAILURE_LIMIT_S", 0.2)
     cfg = parse_config(settings(model_path, tmp_path / "s.json", "x", broadcast_period_s=0.1))
-    start = time.monotonic()
-    assert Daemon(cfg, bus=BrokenBus(send_fails=True, recv_fails=False)).run() == EX_IOERR
-    assert time.monotonic() - start < 3.0
+    bus = SilentBusOnItsOwnClock()
+    daemon = Daemon(cfg, bus=bus, clock=lambda: bus.now_s)
+    assert daemon.run() == EX_IOERR
+    # It gives up once sends have failed for the limit: within one receive wait after it.
+    assert 0.2 < bus.now_s <= 0.2 + daemon_module.MAX_WAIT_S
+    assert daemon.stats.sent == 0 and daemon.stats.send_failures >= 2
+
+
+class SilentBusOnItsOwnClock(BrokenBus):
+    """Sending fails, nothing arrives, and each receive wait advances the daemon's clock
+    (injected) instead of sleeping; it stops the daemon after 60 s of that clock."""
+
+    def __init__(self) -> None:
+        super().__init__(send_fails=True, recv_fails=False)
+        self.now_s = 0.0
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.now_s > 60.0:
+            raise can.CanOperationError("still sending after 60 s")
+        self.now_s += max(timeout or 0.0, 0.001)
+        return None
 
 
 def test_model_that_does_not_fit_the_configuration_is_refused(
