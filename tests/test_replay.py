@@ -170,8 +170,9 @@ def test_errors_are_one_line(
     code, _, err = replay(capsys, str(files["log"]), "--model", str(tmp_path / "none.npz"))
     assert code == 65 and err.startswith("error: model") and "no such file" in err
     assert len(err.strip().splitlines()) == 1
+    (tmp_path / "x.pcap").write_bytes(b"\xd4\xc3\xb2\xa1" + bytes(20))  # a pcap, not a CAN log
     code, _, err = replay(capsys, str(tmp_path / "x.pcap"), "--model", str(files["model"]))
-    assert code == 65 and "expected a suffix" in err
+    assert code == 65 and "expected a CAN log" in err
     code, _, err = replay(capsys, str(files["log"]), "--send", "--model", str(files["model"]))
     assert code == 64 and "-i INTERFACE" in err
 
