@@ -54,7 +54,7 @@ def cycle(job: tuple[float, int, dict[str, object]]) -> tuple[float, Windows, fl
     for t, cid, data in run.frames():
         for w in p.feed(t, cid, data):
             out.append((w.t_end_s - spec.start_s, w.t_start_s - spec.start_s, w.x))
-            gated.append(p.accepted_samples)
+            gated.append(p.stats().samples_accepted)
     for row in run.truth:  # first time in top gear, clutch closed, >= 60 km/h
         t_run, v, gear, engaged = (cast(float, row[i]) for i in (1, 3, 5, 11))
         if first_top is None and gear == 6 and engaged and v * 3.6 >= 60:

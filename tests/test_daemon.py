@@ -24,11 +24,11 @@ from support import write_tiny_model
 from vlsd import daemon as daemon_module
 from vlsd.cli import main
 from vlsd.config import DaemonConfig, parse_config
-from vlsd.daemon import EX_IOERR, Daemon, combined_rejections, receive_filters
+from vlsd.daemon import EX_IOERR, Daemon, receive_filters
 from vlsd.errors import EX_CONFIG, EX_DATAERR
 from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import GLOBAL, PGN_ACK, PGN_ADDRESS_CLAIMED, PGN_REQUEST, build_id, parse_id
-from vlsd.j1939.node import PGN_CVW, PGN_VLSD_STATUS, main_rejection, rejection_code
+from vlsd.publish import PGN_CVW, PGN_VLSD_STATUS
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import ManoeuvreRun, RunSpec
@@ -168,7 +168,7 @@ def test_claims_broadcasts_not_available_answers_requests_and_survives_garbage(
         node = r.daemon.node
         assert node is not None and node.counters["short_requests"] == 1
         session = r.daemon.session
-        assert session is not None and session.pipeline.counters["short_frame"] == 1
+        assert session is not None and session.stats().events["short_frame"] == 1
         assert r.daemon.stats.frame_exceptions == 0
     assert not (tmp_path / "state.json").exists()  # nothing converged: nothing to keep
 
@@ -283,14 +283,6 @@ def test_model_that_does_not_fit_the_configuration_is_refused(
     assert main(["run", "--config", str(path)]) == EX_DATAERR
     err = capsys.readouterr().err.strip().splitlines()
     assert err == [f"error: model {tmp_path / 'none.npz'}: no such file"]
-
-
-def test_status_rejection_weighs_windows_by_their_hop() -> None:
-    gate = {"speed_low": 6, "stale:speed_mps": 3}
-    combined = combined_rejections(gate, {"pedal_low": 1}, hop_len=10)
-    assert combined == {"speed_low": 6, "stale:speed_mps": 3, "window_pedal_low": 10}
-    assert main_rejection(combined, 40) == rejection_code("window_pedal_low") == 9
-    assert main_rejection(combined_rejections(gate, {}, 10), 40) == rejection_code("speed_low")
 
 
 def test_receive_filters_match_pgns_at_any_priority_and_source() -> None:

@@ -6,7 +6,6 @@ from typing import Any
 
 import pytest
 
-from vlsd.aggregate import ACTIVATION_REASONS
 from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import (
     GLOBAL,
@@ -18,23 +17,8 @@ from vlsd.j1939.ids import (
     parse_id,
 )
 from vlsd.j1939.name import Name
-from vlsd.j1939.node import (
-    CANNOT_CLAIM,
-    CLAIMED,
-    CLAIMING,
-    PGN_CVW,
-    PGN_VLSD_STATUS,
-    REJECTION_CODES,
-    REJECTION_NOT_AVAILABLE,
-    Node,
-    NodeConfig,
-    Tx,
-    cvw_payload,
-    main_rejection,
-    rejection_code,
-    status_payload,
-)
-from vlsd.pipeline.core import REASONS
+from vlsd.j1939.node import CANNOT_CLAIM, CLAIMED, CLAIMING, Node, NodeConfig, Tx
+from vlsd.publish import PGN_CVW, cvw_payload
 
 OUR_NAME = Name(identity_number=1000, manufacturer_code=100, function=130)
 CVW_DATA = cvw_payload(9000.0)
@@ -236,29 +220,3 @@ def test_total_transmission_rate_is_bounded() -> None:
     assert sent <= 5 + 20 * 2.0 + 1
     assert sent >= 40
     assert node.next_due_s() < t + 0.1  # queued frames keep the timer short
-
-
-def test_status_payload_and_rejection_codes() -> None:
-    codec = Codec.default()
-    data = status_payload("converged", rejection_code("speed_low"), 150.0, 12, 9020.0)
-    decoded = codec.decode(PGN_VLSD_STATUS, 128, data)
-    assert decoded is not None
-    v = decoded.values
-    assert (v["state"], v["main_rejection"], v["spread_kg"]) == (2.0, 7.0, 150.0)
-    assert (v["windows_used"], v["last_window_mass_kg"]) == (12.0, 9020.0)
-    na = status_payload("no_estimate", REJECTION_NOT_AVAILABLE, None, 0, None)
-    assert na[0] == 0xF0 and na[1:3] == b"\xff\xff" and na[5:7] == b"\xff\xff"
-    assert cvw_payload(None)[:4] == b"\xff\xff\xff\xff"
-    with pytest.raises(ValueError, match="Expected a state"):
-        status_payload("bogus", 0, None, 0, None)
-
-
-def test_every_gate_and_activation_reason_has_its_own_code() -> None:
-    reasons = list(REASONS) + [f"window_{r}" for r in ACTIVATION_REASONS]
-    codes = {rejection_code(r) for r in reasons}
-    assert len(codes) == len(reasons)
-    assert all(1 <= c <= 12 for c in codes)
-    assert rejection_code("stale:speed_mps") == REJECTION_CODES["stale"]
-    assert main_rejection({"braking": 3, "stale:a": 2, "stale:b": 2}, 0) == 1  # 4 stale vs 3
-    assert main_rejection({}, 10) == 0
-    assert main_rejection({}, 0) == REJECTION_NOT_AVAILABLE

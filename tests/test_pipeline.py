@@ -54,7 +54,8 @@ def traffic(
 
 
 def run(frames: Iterator[tuple[float, int, bytes]], **cfg: object) -> tuple[Pipeline, list[Window]]:
-    p = Pipeline(PipelineConfig(**cfg))  # type: ignore[arg-type]
+    """Through a pipeline reading VDC2's acceleration unless `accel_source` says otherwise."""
+    p = Pipeline(PipelineConfig(**{"accel_source": "vdc2", **cfg}))  # type: ignore[arg-type]
     out: list[Window] = []
     for t, can_id, data in frames:
         out.extend(p.feed(t, can_id, data))
@@ -68,14 +69,14 @@ def with_values(change: Values) -> Callable[[float], Values]:
 
 def test_cruise_gives_windows_with_features_in_si_units() -> None:
     p, ws = run(traffic(25.0))
-    assert p.windows == len(ws) > 10
+    assert p.stats().windows == len(ws) > 10
     w = ws[0]
     assert w.x.shape == (100, len(FEATURES))
     np.testing.assert_allclose(w.x[0], [22.0, 0.3, 1500.0, 600.0, 55.2], atol=0.02)
     assert w.t_end_s - w.t_start_s == pytest.approx(9.9)
     assert ws[1].t_start_s - ws[0].t_start_s == pytest.approx(1.0)  # hop
-    assert sum(p.rejections.values()) <= 2  # only before the first frames of each group
-    assert p.reference_torque_source == "EC1"
+    assert sum(p.stats().rejections.values()) <= 2  # only before the first frames of each group
+    assert p.stats().reference_torque_source == "EC1"
 
 
 @pytest.mark.parametrize(
@@ -94,22 +95,22 @@ def test_cruise_gives_windows_with_features_in_si_units() -> None:
 def test_each_gate_reason_rejects_and_is_counted(change: Values, reason: str) -> None:
     p, ws = run(traffic(15.0, with_values(change)))
     assert ws == []
-    assert p.rejections[reason] > 100
-    assert p.summary()["rejections"] and next(iter(p.summary()["rejections"])) == reason
+    assert p.stats().rejections[reason] > 100
+    assert p.stats().rejections and next(iter(p.stats().rejections)) == reason
 
 
 def test_no_reference_torque_without_ec1_unless_configured() -> None:
     p, ws = run(traffic(15.0, ec1=False))
-    assert ws == [] and p.rejections["no_reference_torque"] > 100
+    assert ws == [] and p.stats().rejections["no_reference_torque"] > 100
     p, ws = run(traffic(15.0, ec1=False), reference_torque_nm=956.0)
     assert ws and ws[0].x[0, 3] == pytest.approx(0.60 * 956.0)
-    assert p.summary()["reference_torque_source"] == "config"
+    assert p.stats().reference_torque_source == "config"
 
 
 def test_staleness_ends_a_window_and_names_the_signal() -> None:
     # EEC2 silent between 6 s and 6.4 s: pedal older than its 0.25 s limit
     p, ws = run(traffic(30.0, skip=lambda g, t: g == "EEC2" and 6.0 < t < 6.4))
-    assert p.rejections["stale:pedal_pct"] >= 1
+    assert p.stats().rejections["stale:pedal_pct"] >= 1
     for w in ws:  # no window spans the hole
         assert not (w.t_start_s < 1006.3 < w.t_end_s)
     assert any(w.t_start_s > 1006.3 for w in ws)
@@ -118,7 +119,7 @@ def test_staleness_ends_a_window_and_names_the_signal() -> None:
 def test_short_holes_within_the_staleness_limit_are_held() -> None:
     # one missing CCVS1 (100 ms period, 0.35 s limit): zero-order hold bridges it
     p, ws = run(traffic(25.0, skip=lambda g, t: g == "CCVS1" and 5.0 < t < 5.15))
-    assert not any(r.startswith("stale") for r in p.rejections)
+    assert not any(r.startswith("stale") for r in p.stats().rejections)
     assert len(ws) == len(run(traffic(25.0))[1])
 
 
@@ -126,27 +127,27 @@ def test_backward_time_jump_ends_the_window_and_forgets_state() -> None:
     first = list(traffic(8.0))
     second = list(traffic(25.0, t0=500.0))  # the clock jumps back
     p, ws = run(iter(first + second))
-    assert p.counters["time_jump"] == 1
+    assert p.stats().events["time_jump"] == 1
     assert ws and all(w.t_start_s >= 500.0 for w in ws)
 
 
 def test_gap_in_traffic_ends_the_window() -> None:
     frames = [f for f in traffic(30.0) if not 1008.0 < f[0] < 1010.0]
     p, ws = run(iter(frames))
-    assert p.counters["gap"] == 1
+    assert p.stats().events["gap"] == 1
     assert all(not (w.t_start_s < 1009.0 < w.t_end_s) for w in ws)
 
 
 def test_automated_gearbox_uses_etc1_when_clutch_switch_not_available() -> None:
     auto = {"CCVS1": {"clutch_switch": None}}
     p, ws = run(traffic(15.0, with_values(auto)))
-    assert ws, p.rejections  # driveline engaged, no shift: the clutch counts as engaged
+    assert ws, p.stats().rejections  # driveline engaged, no shift: the clutch counts as engaged
     shifting = {"CCVS1": {"clutch_switch": None}, "ETC1": {"shift_in_process": 1.0}}
     p, ws = run(traffic(15.0, with_values(shifting)))
-    assert ws == [] and p.rejections["clutch_open"] > 100
+    assert ws == [] and p.stats().rejections["clutch_open"] > 100
     open_ = {"CCVS1": {"clutch_switch": None}, "ETC1": {"driveline_engaged": 0.0}}
     p, ws = run(traffic(15.0, with_values(open_)))
-    assert ws == [] and p.rejections["clutch_open"] > 100
+    assert ws == [] and p.stats().rejections["clutch_open"] > 100
 
 
 @pytest.mark.parametrize(("source", "expected"), [("vdc2", 0.3), ("accs", 0.31)])
@@ -163,7 +164,7 @@ def test_acceleration_derived_from_wheel_speed() -> None:
         return v
 
     p, ws = run(traffic(14.0, ramp), accel_source="wheel")
-    assert ws, p.rejections
+    assert ws, p.stats().rejections
     assert ws[0].x[:, 1].mean() == pytest.approx(0.25, abs=0.01)
 
 
@@ -184,15 +185,15 @@ def test_garbage_frames_are_counted_never_raised() -> None:
         p.feed(t, can_id, data)
     for group in ("EEC1", "CCVS1"):  # our groups, too short
         p.feed(t + 0.01, build_id(CODEC.group(group).pgn, 0), b"\x01")
-    assert p.counters["short_frame"] == 2
-    assert p.counters["frames"] == 3002
+    assert p.stats().events["short_frame"] == 2
+    assert p.stats().frames == 3002
 
 
 def test_flag_only_reasons_mark_windows_instead_of_ending_them() -> None:
     braking = with_values({"CCVS1": {"brake_switch": 1.0}})
     p, ws = run(traffic(15.0, braking), flag_only=("braking",))
     assert ws and all(w.flags == frozenset({"braking"}) for w in ws)
-    assert p.rejections["flagged:braking"] > 100 and p.rejections["braking"] == 0
+    assert p.stats().rejections["flagged:braking"] > 100 and p.stats().rejections["braking"] == 0
 
 
 def test_config_errors_are_one_line() -> None:

@@ -189,9 +189,9 @@ def test_default_model_is_the_shipped_n4(
 def test_default_model_missing_says_what_to_do(
     files: dict[str, Path], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import vlsd.cli.replay
+    import vlsd.models
 
-    monkeypatch.setattr(vlsd.cli.replay, "DEFAULT_MODEL", "absent.npz")
+    monkeypatch.setattr(vlsd.models, "DEFAULT", "absent")
     code, _, err = replay(capsys, str(files["log"]))
     assert code == 65 and "absent.npz" in err and "--model" in err
 

@@ -48,10 +48,10 @@ def test_estimates_are_the_models_on_the_pipelines_windows(
     session = Session.from_path(model_path, aggregate_config=CONFIG)
     got = []
     for msg in drive:
-        got += session.feed_message_windows(msg)
+        got += session.feed(msg)
     model = load_model(str(model_path))
     pipeline = Pipeline()
-    windows = [w for msg in drive for w in pipeline.feed_message(msg)]
+    windows = [w for m in drive for w in pipeline.feed(m.timestamp, m.arbitration_id, m.data)]
     assert len(got) == len(windows) == 21
     for (estimate, _), window in zip(got, windows, strict=True):
         assert estimate.t_end_s == window.t_end_s
@@ -65,18 +65,17 @@ def test_estimates_are_the_models_on_the_pipelines_windows(
     assert last.mass_kg == pytest.approx(float(np.median(masses)))
 
 
-def test_feed_message_gives_one_published_per_window(
-    model_path: Path, drive: list[can.Message]
-) -> None:
+def test_feed_gives_one_published_per_window(model_path: Path, drive: list[can.Message]) -> None:
     session = Session.from_path(model_path, aggregate_config=CONFIG)
-    published = [p for msg in drive for p in session.feed_message(msg)]
+    published = [p for msg in drive for _, p in session.feed(msg)]
     assert len(published) == 21
-    summary = session.summary()
-    assert summary["messages"] == len(drive)
-    assert summary["windows"] == 21 and summary["windows_used"] == 21
-    assert summary["activation_rejections"] == {}
-    assert summary["published"]["state"] == "converged"
-    assert summary["reference_torque_source"] == "EC1"
+    stats = session.stats()
+    assert stats.messages == len(drive)
+    assert stats.windows == 21 and stats.windows_used == 21
+    assert stats.activation_rejections == {}
+    assert stats.published.state == "converged"
+    assert stats.reference_torque_source == "EC1"
+    assert stats.to_dict()["published"]["state"] == "converged"
 
 
 def test_activation_rejections_reach_the_summary(
@@ -84,9 +83,9 @@ def test_activation_rejections_reach_the_summary(
 ) -> None:
     strict = AggregateConfig(activation=ActivationRule(min_mean_pedal_pct=80.0))
     session = Session.from_path(model_path, aggregate_config=strict)
-    results = [r for msg in drive for r in session.feed_message_windows(msg)]
+    results = [r for msg in drive for r in session.feed(msg)]
     assert {e.reason for e, _ in results} == {"pedal_low"}
-    assert session.summary()["activation_rejections"] == {"pedal_low": 21}
+    assert session.stats().activation_rejections == {"pedal_low": 21}
     assert session.current().state == "no_estimate"
 
 
@@ -97,7 +96,7 @@ def test_a_model_that_does_not_fit_the_pipeline_is_refused(tmp_path: Path) -> No
     model = load_model(str(short))
     with pytest.raises(DataError, match="window_len"):
         Session(model)
-    vdc2 = tiny_model(tmp_path / "vdc2.npz")
+    vdc2 = tiny_model(tmp_path / "vdc2.npz", PipelineConfig(accel_source="vdc2"))
     with pytest.raises(DataError, match="gate"):
         Session.from_path(vdc2, PipelineConfig(accel_source="wheel"))
     wheel = tiny_model(tmp_path / "wheel.npz", PipelineConfig(accel_source="wheel"))
@@ -123,19 +122,18 @@ def test_a_loading_stop_holds_the_estimate_and_starts_anew(
 ) -> None:
     session = Session.from_path(model_path, aggregate_config=CONFIG)
     for msg in drive:
-        session.feed_message(msg)
+        session.feed(msg)
     converged = session.current()
     assert converged.state == "converged"
     t_end = drive[-1].timestamp
     for msg in standstill(t_end + 0.1, 30.0):  # a short stop: nothing changes
-        session.feed_message(msg)
-    assert session.aggregator.loading_stops == 0
+        session.feed(msg)
+    assert session.stats().loading_stops == 0
     for msg in standstill(t_end + 30.1, 40.0):  # now 70 s with the parking brake set
-        session.feed_message(msg)
-    assert session.aggregator.loading_stops == 1
+        session.feed(msg)
+    assert session.stats().loading_stops == 1
     held = session.current()
     assert (held.state, held.mass_kg, held.windows_used) == ("held", converged.mass_kg, 0)
-    assert session.summary()["loading_stops"] == 1
 
 
 def test_held_mass_is_published_until_convergence(
@@ -143,5 +141,5 @@ def test_held_mass_is_published_until_convergence(
 ) -> None:
     session = Session.from_path(model_path, aggregate_config=CONFIG, held_mass_kg=8123.0)
     assert session.current().state == "held" and session.current().mass_kg == 8123.0
-    states = [p.state for msg in drive for p in session.feed_message(msg)]
+    states = [p.state for msg in drive for _, p in session.feed(msg)]
     assert states == ["held"] * 20 + ["converged"]

@@ -17,10 +17,8 @@ weights the longer stretches more), but convergence counts only *distinct* windo
 counts when it ends at least `min_separation_s` after the last counted one. Without this the
 spread of a few seconds of driving, tiny because its windows nearly coincide, would declare
 convergence. The default, 3 distinct windows 4 s apart (18 s of driving at the least), was
-chosen by bench/activation.py's convergence scan: on the test cycle at 11 masses (seed 300, not
-the cycles the activation rule was derived on) it publishes after at most 21.9 s of gated
-top-gear driving, with a worst published error of 0.76 %; windows sharing no sample (10 s
-apart) took up to 78 s for a worst error of 0.68 %.
+chosen by the convergence scan of `bench/activation.py` (run it for the time to publish and the
+worst published error against other separations; the README quotes its figures).
 
 Publishing. Nothing (`mass_kg` None) until the estimate converges: at least `min_windows`
 distinct windows and a spread within `max_spread_pct` of the estimate. A held value (the
@@ -45,7 +43,9 @@ _PEDAL = FEATURES.index("pedal_pct")
 _ACCEL = FEATURES.index("accel_mps2")
 
 STATES = ("no_estimate", "converging", "converged", "held")
-ACTIVATION_REASONS = ("invalid", "pedal_low", "accel_low", "pedal_released")
+# The activation rule's per-window reasons, in the order of their VlsdMainRejection codes 9..12
+# (vlsd.publish); `ActivationRule.accepts` tests "invalid" first.
+ACTIVATION_REASONS = ("pedal_low", "accel_low", "pedal_released", "invalid")
 
 
 @dataclass(frozen=True)
@@ -57,10 +57,10 @@ class ActivationRule:
     window that the mean alone lets through.
     """
 
-    # Derived by bench/activation.py from N4's errors on 1,112 gated windows of the tailored WLTC
-    # at five masses: of the rules keeping >= 30 % of the windows, this one has the lowest worst
-    # error (3.07 %, p95 1.40 %, against 18.4 % and 3.87 % for all windows). The paper's finding in
-    # numbers: the estimate is good while the truck accelerates, not when the pedal is let go.
+    # Derived by `bench/activation.py` from N4's errors on gated windows of the tailored WLTC at
+    # five masses: of the rules keeping >= 30 % of the windows, the one with the lowest worst error
+    # (run it for the figures). The paper's finding: the estimate is good while the truck
+    # accelerates, not when the pedal is let go.
     min_mean_pedal_pct: float = 0.0
     min_mean_accel_mps2: float = 0.15
     max_pedal_release_pct: float = 40.0

@@ -14,7 +14,6 @@ import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -23,24 +22,21 @@ import yaml
 
 from vlsd.aggregate import ActivationRule, AggregateConfig
 from vlsd.errors import ConfigError
-from vlsd.j1939.name import _LAYOUT, Name
-from vlsd.pipeline.config import ACCEL_SOURCES, PipelineConfig
+from vlsd.j1939.name import SETTABLE_FIELDS, Name
+from vlsd.models import shipped
+from vlsd.pipeline.config import ACCEL_SOURCES, DEFAULT_ACCEL_SOURCE, PipelineConfig
+from vlsd.pipeline.core import SOURCE_GROUPS
 
 DEFAULT_STATE_FILE = "/var/lib/vlsd/state.json"
 MAX_CONFIG_BYTES = 256 * 1024  # a configuration is a few kilobytes (systemd/vlsd.yaml: about 4)
-DEFAULT_MODEL = "N4.npz"  # packaged under vlsd/models/
 LOG_LEVELS = ("debug", "info", "warning", "error")
-# Groups whose sender can be pinned to one source address (truck.sources).
-SOURCE_GROUPS = ("EEC1", "EEC2", "CCVS1", "ETC1", "ETC2", "VDC2", "ACCS")
 # Python-can's interface names, entry-point plugins included.
 INTERFACES = tuple(sorted(can.interfaces.VALID_INTERFACES))
-NAME_FIELDS = tuple(
-    (f, width) for f, _start, width in _LAYOUT if f not in ("reserved", "arbitrary_address_capable")
-)
 
 
-def packaged_model_path(name: str = DEFAULT_MODEL) -> Path:
-    return Path(str(resources.files("vlsd") / "models" / name))
+def packaged_model_path() -> Path:
+    """The shipped default model (vlsd.models.DEFAULT)."""
+    return shipped()
 
 
 @dataclass(frozen=True)
@@ -67,7 +63,7 @@ class J1939Config:
 @dataclass(frozen=True)
 class TruckConfig:
     top_gear: int = 6
-    accel_source: str = "wheel"  # what the shipped models were trained on; every truck has it
+    accel_source: str = DEFAULT_ACCEL_SOURCE
     reference_torque_nm: float | None = None  # fallback until EC1 arrives
     curb_mass_kg: float = 6800.0
     sources: dict[str, int] = field(default_factory=dict)  # group -> only this SA
@@ -245,7 +241,7 @@ class _Section:
 def _name(sec: _Section) -> Name:
     defaults = J1939Config().name
     values = {
-        f: sec.integer(f, getattr(defaults, f), 0, (1 << width) - 1) for f, width in NAME_FIELDS
+        f: sec.integer(f, getattr(defaults, f), 0, (1 << width) - 1) for f, width in SETTABLE_FIELDS
     }
     sec.done()
     return Name(**values)

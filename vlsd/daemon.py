@@ -22,7 +22,7 @@ import signal
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import FrameType
 from typing import Any, TextIO
@@ -30,25 +30,24 @@ from typing import Any, TextIO
 import can
 
 from vlsd.aggregate import Published
+from vlsd.bus import open_bus
 from vlsd.config import DaemonConfig, check_state_file
 from vlsd.errors import ConfigError, VlsdError
 from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import PGN_ADDRESS_CLAIMED, PGN_REQUEST, PGN_TP_CM, PGN_TP_DT
-from vlsd.j1939.node import (
+from vlsd.j1939.node import Node, NodeConfig, Tx
+from vlsd.model import load_model
+from vlsd.pipeline.core import groups_read
+from vlsd.publish import (
     PGN_CVW,
     PGN_VLSD_STATUS,
     REJECTION_NOT_AVAILABLE,
-    Node,
-    NodeConfig,
-    Tx,
     cvw_payload,
-    main_rejection,
-    status_payload,
+    published_status,
+    rejection_between,
 )
-from vlsd.model import load_model
-from vlsd.session import Session
-from vlsd.sim.output import open_bus
-from vlsd.statefile import load_state, save_state, state_from_published
+from vlsd.session import Session, SessionStats
+from vlsd.statefile import held_mass_kg, load_state, save_state, state_from_published
 from vlsd.systemd import Notifier
 
 log = logging.getLogger(__name__)
@@ -63,8 +62,6 @@ REFERENCE_TORQUE_TOLERANCE = 0.02
 STATS_PERIOD_S = 600.0
 PRIORITY_CVW = 6
 PRIORITY_STATUS = 6
-GROUPS_READ = ("EEC1", "EEC2", "CCVS1", "ETC1", "ETC2")
-ACCEL_GROUPS = {"vdc2": "VDC2", "accs": "ACCS"}
 PDU1_READ = (PGN_TP_CM, PGN_TP_DT, PGN_REQUEST, PGN_ADDRESS_CLAIMED)
 PDU2_MASK = 0x03FFFF00  # EDP, DP, PF, PS: the PGN of a PDU2 group, any priority and SA
 PDU1_MASK = 0x03FF0000  # EDP, DP, PF: a PDU1 group to any destination, any priority and SA
@@ -74,11 +71,9 @@ def receive_filters(accel_source: str, codec: Codec | None = None) -> list[dict[
     """python-can `can_filters` (applied by the kernel on SocketCAN) for the frames we read:
     matched on the PGN bits only, any priority and source address."""
     codec = codec or Codec.default()
-    names = list(GROUPS_READ)
-    if accel_source in ACCEL_GROUPS:
-        names.append(ACCEL_GROUPS[accel_source])
     filters = [
-        {"can_id": codec.group(n).pgn << 8, "can_mask": PDU2_MASK, "extended": True} for n in names
+        {"can_id": codec.group(n).pgn << 8, "can_mask": PDU2_MASK, "extended": True}
+        for n in groups_read(accel_source)
     ]
     filters += [{"can_id": pgn << 8, "can_mask": PDU1_MASK, "extended": True} for pgn in PDU1_READ]
     return filters
@@ -96,18 +91,6 @@ def _check_truck_settings(cfg: DaemonConfig, gate: object, model_name: str) -> N
                 f"config: truck.{key}: expected {gate[key]!r} (the model {model_name} was "
                 f"trained with it), but got {have!r}"
             )
-
-
-def combined_rejections(
-    gate: Mapping[str, int], windows: Mapping[str, int], hop_len: int
-) -> Counter[str]:
-    """Gate rejections (samples) and activation rejections (windows) in one unit: a rejected
-    window counts as the `hop_len` samples it adds. Activation reasons get a "window_" prefix,
-    as in vlsd.j1939.node.REJECTION_CODES."""
-    out: Counter[str] = Counter(gate)
-    for reason, n in windows.items():
-        out[f"window_{reason}"] += n * hop_len
-    return out
 
 
 def format_published(p: Published) -> str:
@@ -163,9 +146,7 @@ class Daemon:
         self._saved_this_run = False
         self._send_failing_since: float | None = None
         self._torque_checked = False
-        self._status_rejections: Counter[str] = Counter()
-        self._status_window_rejections: Counter[str] = Counter()
-        self._status_accepted = 0
+        self._status_stats: SessionStats | None = None  # at the last status frame
         self._rejection = REJECTION_NOT_AVAILABLE
         self.start_s = clock()
         self.ready_s: float | None = None
@@ -180,9 +161,8 @@ class Daemon:
         check_state_file(cfg.state_file)
         held: float | None = None
         if cfg.state_file is not None:
-            state = load_state(cfg.state_file)
-            if state is not None:
-                mass = float(state["mass_kg"])
+            mass = held_mass_kg(load_state(cfg.state_file))
+            if mass is not None:
                 if mass < cfg.truck.curb_mass_kg:
                     log.warning(
                         "state file %s: mass %.0f kg is below the curb mass %.0f kg; ignored",
@@ -214,9 +194,11 @@ class Daemon:
 
     def _open_bus(self) -> can.BusABC:
         b = self.config.bus
-        bus = self.bus if self.bus is not None else open_bus(b.interface, b.channel, b.bitrate)
-        bus.set_filters(receive_filters(self.config.truck.accel_source))  # type: ignore[arg-type]
-        return bus
+        filters = receive_filters(self.config.truck.accel_source)
+        if self.bus is None:
+            return open_bus(b.interface, b.channel, b.bitrate, can_filters=filters)
+        self.bus.set_filters(filters)  # type: ignore[arg-type]
+        return self.bus
 
     def _make_node(self, published: Published) -> Node:
         j = self.config.j1939
@@ -306,7 +288,7 @@ class Daemon:
         try:
             if msg.is_extended_id and not msg.is_error_frame and not msg.is_remote_frame:
                 tx = node.on_frame(now, msg.arbitration_id, bytes(msg.data))
-            published = session.feed_message(msg)
+            published = [p for _, p in session.feed(msg)]
         except Exception:  # a bug on odd data must not take the sensor down: count it
             self.stats.frame_exceptions += 1
             n = self.stats.frame_exceptions
@@ -315,8 +297,8 @@ class Daemon:
             return tx
         for p in published:
             self._publish(p, node)
-        if not self._torque_checked:
-            self._check_reference_torque(session)
+        if published and not self._torque_checked:
+            self._check_reference_torque(session.stats())
         return tx
 
     def _publish(self, p: Published, node: Node) -> None:
@@ -364,11 +346,11 @@ class Daemon:
         log.info("state saved to %s: %.0f kg", self.config.state_file, p.mass_kg or 0.0)
         return True
 
-    def _check_reference_torque(self, session: Session) -> None:
-        p = session.pipeline
-        ec1 = p.reference_torque_nm
-        if ec1 is None:
+    def _check_reference_torque(self, stats: SessionStats) -> None:
+        ec1_seen = stats.reference_torque_source == "EC1"
+        if self._torque_checked or not ec1_seen or stats.reference_torque_nm is None:
             return
+        ec1 = stats.reference_torque_nm
         self._torque_checked = True
         configured = self.config.truck.reference_torque_nm
         log.info("engine reference torque from EC1: %.0f N*m", ec1)
@@ -386,25 +368,15 @@ class Daemon:
 
     def _refresh_status(self, session: Session, node: Node) -> None:
         """Before each periodic status frame: the main rejection since the last one."""
-        p = session.pipeline
-        windows = session.aggregator.rejections
-        delta = combined_rejections(
-            p.rejections - self._status_rejections,
-            windows - self._status_window_rejections,
-            p.config.hop_len,
-        )
-        accepted = p.accepted_samples - self._status_accepted
-        self._status_rejections = Counter(p.rejections)
-        self._status_window_rejections = Counter(windows)
-        self._status_accepted = p.accepted_samples
-        self._rejection = main_rejection(delta, accepted)
+        stats = session.stats()
+        self._rejection = rejection_between(self._status_stats, stats)
+        self._status_stats = stats
+        self._check_reference_torque(stats)
         if self.published is not None:
             node.set_data(PGN_VLSD_STATUS, self._status_data(self.published))
 
     def _status_data(self, p: Published) -> bytes:
-        return status_payload(
-            p.state, self._rejection, p.spread_kg, p.windows_used, p.last_window_mass_kg
-        )
+        return published_status(p, self._rejection)
 
     def _send(self, frames: list[Tx]) -> bool:
         """Send frames; False when the bus has refused transmissions for too long."""
@@ -458,12 +430,12 @@ class Daemon:
         if s.frame_exceptions:
             parts.append(f"frame_exceptions={s.frame_exceptions}")
         if self.session is not None:
-            summary = self.session.summary()
-            parts.append(f"windows={summary['windows']}")
-            parts.append(f"windows_used={summary['windows_used']}")
-            events = summary["events"]
+            stats = self.session.stats()
+            parts.append(f"windows={stats.windows}")
+            parts.append(f"windows_used={stats.windows_used}")
+            events = stats.events
             parts += [f"{k}={v}" for k, v in sorted(events.items(), key=lambda kv: -kv[1])[:6]]
-            tp = self.session.pipeline.tp.counters
+            tp = stats.transport
             parts += [f"tp.{k}={v}" for k, v in tp.items() if v and k != "bam_started"]
         if self.node is not None:
             parts += [f"node.{k}={v}" for k, v in self.node.counters.items() if v]
@@ -499,4 +471,4 @@ class Daemon:
         self.notifier.close()
 
 
-__all__ = ["EX_IOERR", "Daemon", "combined_rejections", "format_published", "receive_filters"]
+__all__ = ["EX_IOERR", "Daemon", "format_published", "receive_filters"]

@@ -133,7 +133,7 @@ def _one_run(
     spec = RunSpec(mass_kg=mass, seed=seed, sensors=sensors)
     run: Run = ManoeuvreRun(spec, manoeuvre, lead_in_s=lead_in_s)
     windows, pipeline = windows_of(run.frames(), config)
-    return [w.x for w in windows], dict(pipeline.rejections)
+    return [w.x for w in windows], dict(pipeline.stats().rejections)
 
 
 def cache_dir() -> Path:

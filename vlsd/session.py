@@ -7,6 +7,7 @@ have published it: pipeline (decode, resample, gate, windows) -> model -> aggreg
 from __future__ import annotations
 
 import json
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -43,7 +44,38 @@ def check_model(model: LstmModel, spec: Mapping[str, Any], name: str = "model") 
             )
 
 
+@dataclass(frozen=True)
+class SessionStats:
+    """A snapshot of what a session has counted: the daemon's status frames and log lines,
+    replay's summary and the tests all read this."""
+
+    messages: int  # every message fed, J1939 or not
+    frames: int  # J1939 data frames the pipeline took
+    samples_accepted: int  # grid samples the gate passed
+    windows: int  # windows the pipeline completed
+    windows_used: int  # windows the activation rule let into an estimate (all estimates)
+    hop_len: int  # samples between windows: what a refused window would have added
+    rejections: Counter[str]  # samples refused, by gate reason (most frequent first)
+    activation_rejections: Counter[str]  # windows refused, by activation reason
+    events: Counter[str]  # per-frame trouble and events
+    transport: Counter[str]  # BAM reassembly counters
+    loading_stops: int
+    reference_torque_nm: float | None
+    reference_torque_source: str  # "EC1", "config" or "none"
+    last_t_s: float | None  # the latest frame time
+    published: Published
+
+    def to_dict(self) -> dict[str, Any]:
+        """The summary as JSON-ready values (replay's summary line is built from it)."""
+        out = asdict(self)
+        for key in ("rejections", "activation_rejections", "events", "transport"):
+            out[key] = dict(out[key])
+        return out
+
+
 class Session:
+    """Feed it messages (`feed`), read it back (`current`, `stats`)."""
+
     def __init__(
         self,
         model: LstmModel,
@@ -54,9 +86,11 @@ class Session:
         config = pipeline_config or PipelineConfig()
         check_model(model, config.spec())
         self.model = model
-        self.pipeline = Pipeline(config)
-        self.aggregator = Aggregator(aggregate_config or AggregateConfig(), held_mass_kg)
-        self.messages = 0
+        self.config = config
+        self._pipeline = Pipeline(config)
+        self._aggregator = Aggregator(aggregate_config or AggregateConfig(), held_mass_kg)
+        self._messages = 0
+        self._not_fed: Counter[str] = Counter()  # error frames, 11-bit or remote frames
         self._observe_dt = 1.0 / config.sample_rate_hz
         self._last_observe_t: float | None = None
 
@@ -73,16 +107,19 @@ class Session:
         model = load_model(str(path), expect=config.spec())
         return cls(model, config, aggregate_config, held_mass_kg)
 
-    def feed_message(self, msg: can.Message) -> list[Published]:
-        """One frame; one Published per window the pipeline completed with it (usually none)."""
-        return [published for _, published in self.feed_message_windows(msg)]
-
-    def feed_message_windows(self, msg: can.Message) -> list[tuple[WindowEstimate, Published]]:
-        """As `feed_message`, with each window's own estimate and activation verdict."""
-        self.messages += 1
-        windows = self.pipeline.feed_message(msg)
+    def feed(self, msg: can.Message) -> list[tuple[WindowEstimate, Published]]:
+        """One message; per window the pipeline completed with it (usually none), that window's
+        own estimate and the published estimate after it."""
+        self._messages += 1
+        if msg.is_error_frame:
+            self._not_fed["error_frames"] += 1
+            return []
+        if not msg.is_extended_id or msg.is_remote_frame:
+            self._not_fed["not_j1939"] += 1
+            return []
+        windows = self._pipeline.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data))
         out: list[tuple[WindowEstimate, Published]] = []
-        agg = self.aggregator
+        agg = self._aggregator
         for window in windows:
             try:
                 mass_kg = self.model.predict_one(window.x)
@@ -101,23 +138,35 @@ class Session:
         if last is not None and last <= t_s < last + self._observe_dt:
             return
         self._last_observe_t = t_s
-        p = self.pipeline
-        self.aggregator.observe(t_s, p.latest("speed_mps", t_s), p.latest("parking_brake", t_s))
+        p = self._pipeline
+        self._aggregator.observe(t_s, p.latest("speed_mps", t_s), p.latest("parking_brake", t_s))
 
     def current(self) -> Published:
-        return self.aggregator.current()
+        return self._aggregator.current()
 
-    def summary(self) -> dict[str, Any]:
-        agg = self.aggregator
-        out: dict[str, Any] = dict(self.pipeline.summary())
-        out["messages"] = self.messages
-        out["windows_used"] = agg.windows_used_total
-        out["activation_rejections"] = dict(
-            sorted(agg.rejections.items(), key=lambda kv: (-kv[1], kv[0]))
+    def stats(self) -> SessionStats:
+        p = self._pipeline.stats()
+        agg = self._aggregator
+        events = Counter(p.events) + self._not_fed
+        return SessionStats(
+            messages=self._messages,
+            frames=p.frames,
+            samples_accepted=p.samples_accepted,
+            windows=p.windows,
+            windows_used=agg.windows_used_total,
+            hop_len=self.config.hop_len,
+            rejections=p.rejections,
+            activation_rejections=Counter(
+                dict(sorted(agg.rejections.items(), key=lambda kv: (-kv[1], kv[0])))
+            ),
+            events=Counter(dict(sorted(events.items()))),
+            transport=p.transport,
+            loading_stops=agg.loading_stops,
+            reference_torque_nm=p.reference_torque_nm,
+            reference_torque_source=p.reference_torque_source,
+            last_t_s=p.last_t_s,
+            published=agg.current(),
         )
-        out["loading_stops"] = agg.loading_stops
-        out["published"] = asdict(agg.current())
-        return out
 
 
-__all__ = ["Session", "WindowEstimate", "check_model"]
+__all__ = ["Session", "SessionStats", "WindowEstimate", "check_model"]

@@ -1,4 +1,5 @@
-"""The `vlsd` command line. Each subcommand is one module with `add_subparser`."""
+"""The `vlsd` command line. Each subcommand is one module with `add_subparser`, imported only
+when it is the one chosen: `vlsd run` never loads the simulator, training or plotting."""
 
 from __future__ import annotations
 
@@ -11,12 +12,25 @@ import sys
 from vlsd import __version__
 from vlsd.errors import VlsdError
 
-# Subcommand modules. Each keeps its heavy imports (torch, matplotlib) inside its command
-# function, so `vlsd run` never pays for training or plotting.
-COMMANDS = ["simulate", "replay", "run", "train", "evaluate", "demo"]
+# name -> (module under vlsd.cli, the line `vlsd --help` shows for it)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("simulate", "simulate a truck and write its J1939 traffic"),
+    "replay": ("replay", "replay a CAN log through the estimator"),
+    "run": ("run", "run the load-sensor daemon on a CAN bus"),
+    "train": ("train", "train the mass network on a simulated training grid"),
+    "evaluate": ("evaluate", "judge models on the tailored WLTC test cycle (T1-T6, 21 masses)"),
+    "demo": ("demo", "simulated truck + daemon on a virtual bus, estimate beside the truth"),
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def chosen_command(argv: list[str]) -> str:
+    """The subcommand named in `argv` ("" when none): the first argument not an option."""
+    return next((a for a in argv if not a.startswith("-")), "")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser, with the full options of `command` only (the others are listed by name and
+    help, their modules not imported); None: every command in full."""
     parser = argparse.ArgumentParser(
         prog="vlsd", description="Virtual load sensor for heavy trucks (J1939)."
     )
@@ -24,9 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    for name in COMMANDS:
-        module = importlib.import_module(f"vlsd.cli.{name}")
-        module.add_subparser(sub)
+    for name, (module_name, help_text) in COMMANDS.items():
+        if command is None or name == command:
+            module = importlib.import_module(f"vlsd.cli.{module_name}")
+            module.add_subparser(sub)
+        else:
+            sub.add_parser(name, help=help_text)
     return parser
 
 
@@ -38,12 +55,12 @@ LEAN = ("run", "demo")
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    command = next((a for a in argv if not a.startswith("-")), "")
+    command = chosen_command(argv)
     if command in (*LEAN, "replay", "evaluate"):
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if command in LEAN:
         sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
-    parser = build_parser()
+    parser = build_parser(command if command in COMMANDS else "")
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if args.debug else logging.INFO,

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import cantools
 
 from vlsd.j1939.ids import GLOBAL, build_id
-from vlsd.j1939.signals import FEATURES
+from vlsd.j1939.signals import SIGNAL_NAMES
 
 
 @dataclass(frozen=True)
@@ -111,7 +111,7 @@ class Codec:
         self.by_pgn: dict[int, Group] = {}
         for message in self.db.messages:
             pgn = (message.frame_id >> 8) & 0x3FFFF
-            table = FEATURES.get(message.name, {})
+            table = SIGNAL_NAMES.get(message.name, {})
             fields = []
             for sig in message.signals:
                 if sig.byte_order != "little_endian" or sig.is_signed:

@@ -16,6 +16,11 @@ PGN_ADDRESS_CLAIMED = 0xEE00
 PGN_DM1 = 0xFECA
 
 
+def is_pdu1(pgn: int) -> bool:
+    """PDU1 (PF < 240): the PS byte is a destination address, not part of the PGN (J1939-21)."""
+    return ((pgn >> 8) & 0xFF) < 240
+
+
 class J1939Id(NamedTuple):
     priority: int
     pgn: int
@@ -30,7 +35,7 @@ def parse_id(can_id: int) -> J1939Id:
     pf = (can_id >> 16) & 0xFF
     dp_edp = (can_id >> 24) & 0x03
     priority = (can_id >> 26) & 0x07
-    if pf < 240:
+    if pf < 240:  # is_pdu1, inline: this runs for every frame
         return J1939Id(priority, (dp_edp << 16) | (pf << 8), sa, ps)
     return J1939Id(priority, (dp_edp << 16) | (pf << 8) | ps, sa, GLOBAL)
 
@@ -41,7 +46,6 @@ def build_id(pgn: int, sa: int, priority: int = 6, da: int = GLOBAL) -> int:
         raise ValueError(f"Expected priority 0..7, but got {priority}.")
     if not 0 <= sa <= 0xFF or not 0 <= da <= 0xFF:
         raise ValueError(f"Expected addresses 0..255, but got sa={sa}, da={da}.")
-    pf = (pgn >> 8) & 0xFF
-    if pf < 240:
+    if is_pdu1(pgn):
         pgn = (pgn & 0x3FF00) | da
     return (priority << 26) | ((pgn & 0x3FFFF) << 8) | sa

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 # (field, first bit, width) in the NAME, least significant first.
-_LAYOUT = (
+LAYOUT = (
     ("identity_number", 0, 21),
     ("manufacturer_code", 21, 11),
     ("ecu_instance", 32, 3),
@@ -16,6 +16,13 @@ _LAYOUT = (
     ("vehicle_system_instance", 56, 4),
     ("industry_group", 60, 3),
     ("arbitrary_address_capable", 63, 1),
+)
+
+
+# The fields an integrator sets (a product's identity), with their widths in bits: all but the
+# reserved bit and the arbitrary-address-capable flag (a node's behaviour, configured apart).
+SETTABLE_FIELDS = tuple(
+    (f, width) for f, _start, width in LAYOUT if f not in ("reserved", "arbitrary_address_capable")
 )
 
 
@@ -33,7 +40,7 @@ class Name:
     arbitrary_address_capable: int = 1
 
     def __post_init__(self) -> None:
-        for field, _start, width in _LAYOUT:
+        for field, _start, width in LAYOUT:
             value = getattr(self, field)
             if not 0 <= value < (1 << width):
                 raise ValueError(
@@ -42,7 +49,7 @@ class Name:
 
     def to_int(self) -> int:
         value = 0
-        for field, start, _width in _LAYOUT:
+        for field, start, _width in LAYOUT:
             value |= getattr(self, field) << start
         return value
 
@@ -51,7 +58,7 @@ class Name:
 
     @classmethod
     def from_int(cls, value: int) -> Name:
-        kwargs = {f: (value >> start) & ((1 << width) - 1) for f, start, width in _LAYOUT}
+        kwargs = {f: (value >> start) & ((1 << width) - 1) for f, start, width in LAYOUT}
         return cls(**kwargs)
 
     @classmethod

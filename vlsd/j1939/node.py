@@ -1,8 +1,7 @@
 """A J1939 node as a pure state machine: fed received frames and times, it returns frames to send.
 
 It reads no clock and touches no socket (the daemon does both), so every rule below is testable
-frame by frame. Rules, from SAE J1939-81 (network management) and J1939-21 (data link) as
-summarised in shared/design/j1939.md:
+frame by frame. Rules, from SAE J1939-81 (network management) and SAE J1939-21 (data link):
 
 - Address claim before anything else: Address Claimed (PGN 60928) from the preferred address to
   global, carrying our 64-bit NAME. The address is ours once CLAIM_WAIT_S (250 ms) pass without a
@@ -18,23 +17,21 @@ summarised in shared/design/j1939.md:
   request was global). A Request addressed to us for a group we do not send gets a NACK
   (Acknowledgement, PGN 59392, control byte 1), sent to global with the requester's address in
   byte 5 and the requested PGN in bytes 6-8; global requests for such groups are ignored.
-- Nothing else: the registered groups (CVW, VLSD_STATUS) at their periods, once the address is
+- Nothing else: the registered groups (vlsd: CVW, VLSD_STATUS) at their periods, once the address is
   claimed. Transmission is bounded by a token bucket over all frames and by answering each
   (PGN, requester) at most once per `request_interval_s`; frames that must wait are queued, one
   per destination slot (a newer frame for the same slot replaces the older one).
 
-The groups vlsd sends and their payload helpers are at the end of this module.
+The node is generic: what the groups carry is the caller's (vlsd's payloads: vlsd.publish).
 """
 
 from __future__ import annotations
 
 import math
 import random
-from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
 
-from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import (
     GLOBAL,
     NULL_ADDRESS,
@@ -42,6 +39,7 @@ from vlsd.j1939.ids import (
     PGN_ADDRESS_CLAIMED,
     PGN_REQUEST,
     build_id,
+    is_pdu1,
     parse_id,
 )
 from vlsd.j1939.name import Name
@@ -118,10 +116,6 @@ class _Group:
         self.period_s = period_s
         self.data = data
         self.next_due_s = math.inf
-
-
-def _is_pdu1(pgn: int) -> bool:
-    return ((pgn >> 8) & 0xFF) < 240
 
 
 # Queue slots: ("claim",), ("cannot_claim",), ("group", pgn, da), ("nack", requester, pgn).
@@ -309,7 +303,7 @@ class Node:
         if not self._rate_ok(t_s, pgn, sa):
             return
         if group is not None:
-            reply_to = sa if to_us and _is_pdu1(pgn) and sa != NULL_ADDRESS else GLOBAL
+            reply_to = sa if to_us and is_pdu1(pgn) and sa != NULL_ADDRESS else GLOBAL
             self._enqueue(("group", pgn, reply_to))
             self.counters["requests_answered"] += 1
         else:
@@ -393,89 +387,3 @@ class Node:
             out.append(tx)
         self.counters["sent"] += len(out)
         return out
-
-
-# -- the groups vlsd sends -------------------------------------------------------------------
-
-PGN_CVW = 0xFE70  # Combination Vehicle Weight, 65136
-PGN_VLSD_STATUS = 0xFF50  # our status frame, Proprietary B (dbc/vlsd.dbc)
-
-# VlsdState (dbc/vlsd.dbc): the aggregate's state as a 4-bit code.
-STATE_CODES: Mapping[str, int] = {"no_estimate": 0, "converging": 1, "converged": 2, "held": 3}
-
-# VlsdMainRejection: why samples or windows were not used, as 4-bit codes; the one table of them.
-# 1-8 are the pipeline gate's per-sample reasons (vlsd.pipeline.core.REASONS; "stale:x" and
-# "invalid:x" by their prefix), 9-12 the activation rule's per-window reasons
-# (vlsd.aggregate.ACTIVATION_REASONS, prefixed "window_").
-REJECTION_CODES: Mapping[str, int] = {
-    "": 0,  # samples were evaluated and none was rejected
-    "stale": 1,
-    "invalid": 2,
-    "no_reference_torque": 3,
-    "clutch_open": 4,
-    "not_top_gear": 5,
-    "braking": 6,
-    "speed_low": 7,
-    "speed_high": 8,
-    "window_pedal_low": 9,
-    "window_accel_low": 10,
-    "window_pedal_released": 11,
-    "window_invalid": 12,
-}
-REJECTION_OTHER = 13  # a reason missing from the table
-REJECTION_NOT_AVAILABLE = 15  # no sample evaluated since the last status frame
-
-
-def rejection_code(reason: str) -> int:
-    """The VlsdMainRejection code of one gate reason (e.g. "stale:speed_mps" -> 1)."""
-    return REJECTION_CODES.get(reason.split(":", 1)[0], REJECTION_OTHER)
-
-
-def main_rejection(rejected: Mapping[str, int], accepted_samples: int) -> int:
-    """The code of the most frequent reason among `rejected` (sample counts since the last
-    status frame; a rejected window counts as the samples it adds, its hop); 0 when samples
-    were accepted and none rejected, 15 when nothing was evaluated."""
-    by_code: dict[int, int] = {}
-    for reason, count in rejected.items():
-        if count > 0:
-            code = rejection_code(reason)
-            by_code[code] = by_code.get(code, 0) + count
-    if not by_code:
-        return 0 if accepted_samples > 0 else REJECTION_NOT_AVAILABLE
-    return max(sorted(by_code), key=lambda c: by_code[c])
-
-
-def cvw_payload(mass_kg: float | None, codec: Codec | None = None) -> bytes:
-    """CVW with SPN 1585 (powered vehicle weight) and SPN 1760 (gross combination vehicle
-    weight) both set to the estimate; None sends "not available" (0xFFFF) in both."""
-    codec = codec or Codec.default()
-    return codec.encode(
-        "CVW", {"powered_vehicle_weight_kg": mass_kg, "gross_combination_weight_kg": mass_kg}
-    )
-
-
-def status_payload(
-    state: str,
-    rejection: int,
-    spread_kg: float | None,
-    windows_used: int,
-    last_window_mass_kg: float | None,
-    codec: Codec | None = None,
-) -> bytes:
-    """VLSD_STATUS (PGN 0xFF50) as laid out in dbc/vlsd.dbc."""
-    if state not in STATE_CODES:
-        raise ValueError(f"Expected a state in {', '.join(STATE_CODES)}, but got {state!r}.")
-    if not 0 <= rejection <= 15:
-        raise ValueError(f"Expected a rejection code 0..15, but got {rejection}.")
-    codec = codec or Codec.default()
-    return codec.encode(
-        "VLSD_STATUS",
-        {
-            "state": float(STATE_CODES[state]),
-            # 14 and 15 are the 4-bit field's error / not-available codes: sent as all ones
-            "main_rejection": float(rejection) if rejection <= REJECTION_OTHER else None,
-            "spread_kg": spread_kg,
-            "windows_used": float(windows_used),
-            "last_window_mass_kg": last_window_mass_kg,
-        },
-    )

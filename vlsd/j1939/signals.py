@@ -1,15 +1,16 @@
 """The one place where DBC signal names meet the names the rest of vlsd uses.
 
-Each entry maps (group, DBC signal) to a feature name with its unit in the name and the factor
-from the DBC's unit to that unit. Everything outside vlsd.j1939 speaks feature names only.
+Each entry maps (group, DBC signal) to a signal name with its unit in the name and the factor
+from the DBC's unit to that unit. Everything outside vlsd.j1939 speaks these names only. (The
+network's inputs are another list: vlsd.pipeline.config.FEATURES.)
 """
 
 from __future__ import annotations
 
 KMH = 1.0 / 3.6  # km/h -> m/s
 
-# group -> {DBC signal name: (feature name, factor from DBC unit to feature unit)}
-FEATURES: dict[str, dict[str, tuple[str, float]]] = {
+# group -> {DBC signal name: (our signal name, factor from DBC unit to our unit)}
+SIGNAL_NAMES: dict[str, dict[str, tuple[str, float]]] = {
     "EEC1": {
         "EngTorqueMode": ("torque_mode", 1.0),
         "DriversDemandEngPercentTorque": ("demand_torque_pct", 1.0),

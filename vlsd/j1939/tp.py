@@ -4,8 +4,8 @@ A group longer than 8 bytes (EC1, DM1 with several codes) is broadcast as one TP
 (PGN 0xEC00 to DA 0xFF: control byte 0x20, total size 2 bytes LE, packet count, 0xFF, the PGN
 3 bytes LE) followed by that many TP.DT frames (PGN 0xEB00: sequence number 1..n, then 7 payload
 bytes, the last packet padded with 0xFF), 50-200 ms apart. A receiver drops the message when more
-than T1 = 750 ms pass between packets. Facts from SAE J1939-21 as summarised in
-shared/design/j1939.md and in "J1939 Transport Protocol", https://embeddedflakes.com/j1939-transport-protocol/
+than T1 = 750 ms pass between packets. Facts from SAE J1939-21 (data link layer: transport protocol)
+and "J1939 Transport Protocol", https://embeddedflakes.com/j1939-transport-protocol/
 
 `BamReassembler.feed` sees every frame on the bus, so it rejects non-TP identifiers with one shift
 and one comparison. It never raises on bus data: each frame it cannot use is counted under a

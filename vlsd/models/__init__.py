@@ -1,4 +1,5 @@
-"""The shipped models N1-N4 (`vlsd/models/N*.npz`), trained by `scripts/train-models`."""
+"""The shipped models N1-N4 (`vlsd/models/N*.npz`), trained by `scripts/train-models`; the one
+place that names the default model (the daemon's, replay's, the demo's)."""
 
 from __future__ import annotations
 
@@ -9,8 +10,9 @@ NAMES = ("N1", "N2", "N3", "N4")
 DEFAULT = "N4"  # the widest load range
 
 
-def shipped(name: str = DEFAULT) -> Path:
-    return Path(str(resources.files("vlsd.models") / f"{name}.npz"))
+def shipped(name: str | None = None) -> Path:
+    """The path of a shipped model (None: the default)."""
+    return Path(str(resources.files("vlsd.models") / f"{name or DEFAULT}.npz"))
 
 
 def available() -> dict[str, Path]:

@@ -4,6 +4,6 @@ decode (J1939 codec) -> signal state -> resampling onto a fixed grid -> gate -> 
 """
 
 from vlsd.pipeline.config import FEATURES, PipelineConfig
-from vlsd.pipeline.core import Pipeline, Window
+from vlsd.pipeline.core import Pipeline, PipelineStats, Window
 
-__all__ = ["FEATURES", "Pipeline", "PipelineConfig", "Window"]
+__all__ = ["FEATURES", "Pipeline", "PipelineConfig", "PipelineStats", "Window"]

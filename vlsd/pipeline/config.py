@@ -9,6 +9,8 @@ from typing import Any
 FEATURES = ("speed_mps", "accel_mps2", "engine_speed_rpm", "engine_torque_nm", "pedal_pct")
 
 ACCEL_SOURCES = ("vdc2", "accs", "wheel")
+# What the shipped models were trained on and the daemon's default: every truck has wheel speed.
+DEFAULT_ACCEL_SOURCE = "wheel"
 
 # How old a held value may get before the sample counts as stale: about three periods of the
 # group that carries it on a real truck (shared design notes), but never less than 0.15 s.
@@ -31,7 +33,7 @@ class PipelineConfig:
     sample_rate_hz: float = 10.0
     window_s: float = 10.0
     hop_s: float = 1.0  # a new window every hop while the gate stays open
-    accel_source: str = "vdc2"
+    accel_source: str = DEFAULT_ACCEL_SOURCE
     top_gear: int = 6
     min_speed_kmh: float = 60.0
     max_speed_kmh: float = 95.0
@@ -108,7 +110,7 @@ class PipelineConfig:
         settings: dict[str, Any] = {
             "sample_rate_hz": rate,
             "window_s": int(metadata["window_len"]) / rate,
-            "accel_source": gate.get("accel_source", "vdc2"),
+            "accel_source": gate.get("accel_source", DEFAULT_ACCEL_SOURCE),
             "top_gear": gate.get("top_gear", 6),
             "min_speed_kmh": gate.get("min_speed_kmh", 60.0),
             "max_speed_kmh": gate.get("max_speed_kmh", 95.0),

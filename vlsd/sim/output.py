@@ -5,13 +5,13 @@ from __future__ import annotations
 import csv
 import os
 import tempfile
-import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import can
 
-from vlsd.errors import UsageError, VlsdError
+from vlsd.bus import open_bus, send_paced
+from vlsd.errors import UsageError
 from vlsd.sim.traffic import Frame
 
 
@@ -97,44 +97,11 @@ def write_log(
     return count
 
 
-def open_bus(interface: str, channel: str | None, bitrate: int | None) -> can.BusABC:
-    """A python-can bus from our own options only (no /etc/can.conf, no CAN_* variables)."""
-    kwargs: dict[str, object] = {"interface": interface, "ignore_config": True}
-    if channel is not None:
-        kwargs["channel"] = channel
-    if bitrate is not None:
-        kwargs["bitrate"] = bitrate
-    try:
-        return can.Bus(**kwargs)  # type: ignore[arg-type]
-    except (can.CanInterfaceNotImplementedError, NotImplementedError, ImportError) as exc:
-        raise UsageError(
-            f"cannot open bus: expected a python-can interface such as socketcan or virtual, "
-            f"but got {interface!r} ({exc})"
-        ) from None
-    except (can.CanError, OSError, ValueError) as exc:
-        raise VlsdError(f"cannot open {interface} bus {channel!r}: {exc}") from None
-
-
 def play(
     bus: can.BusABC, frames: Iterable[Frame], rate: float = 1.0, keep_timestamps: bool = False
 ) -> int:
-    """Send frames at their recorded pace (`rate` times real time); returns the count sent.
-    `keep_timestamps` sends the simulated times along (a python-can `virtual` bus opened with
-    `preserve_timestamps=True` hands them to its receivers: truck time faster than wall time)."""
-    start_wall = time.monotonic()
-    start_t: float | None = None
-    count = 0
-    for frame in frames:
-        if start_t is None:
-            start_t = frame[0]
-        due = start_wall + (frame[0] - start_t) / rate
-        delay = due - time.monotonic()
-        if delay > 0:
-            time.sleep(delay)
-        msg = to_message(frame)
-        msg.is_rx = False
-        if not keep_timestamps:
-            msg.timestamp = 0.0
-        bus.send(msg)
-        count += 1
-    return count
+    """Send simulated frames at their recorded pace (`vlsd.bus.paced`); returns the count sent."""
+    return send_paced(bus, (to_message(f) for f in frames), rate, keep_timestamps)
+
+
+__all__ = ["open_bus", "play", "supported_suffix", "to_message", "truth_path", "write_log"]

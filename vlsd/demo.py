@@ -1,0 +1,138 @@
+"""The product at work without hardware: a simulated truck drives the tailored WLTC onto a
+python-can `virtual` bus (faster than real time, the truck's clock travelling with each frame),
+while the daemon listens on the same bus and publishes its estimate.
+
+`Demo` owns the two threads (daemon and truck); `vlsd demo` (vlsd.cli.demo) prints what
+`Demo.watch` reports beside the truth.
+"""
+
+from __future__ import annotations
+
+import random
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import can
+
+from vlsd.aggregate import Published
+from vlsd.bus import paced
+from vlsd.config import BusConfig, DaemonConfig, TruckConfig
+from vlsd.daemon import Daemon
+from vlsd.errors import UsageError
+from vlsd.model.file import read_metadata
+from vlsd.pipeline.config import DEFAULT_ACCEL_SOURCE
+from vlsd.sim.output import to_message
+from vlsd.sim.scenario import CycleRun, RunSpec
+
+READY_TIMEOUT_S = 30.0
+BEAT_S = 100.0  # a line every this much driving, besides one per change
+
+
+class Demo:
+    """One drive: `start` the daemon, `watch` the estimate while the truck drives, `stop`."""
+
+    def __init__(
+        self,
+        mass_kg: float | None = None,
+        seed: int | None = None,
+        rate: float = 25.0,
+        model: str | None = None,
+    ) -> None:
+        if rate <= 0:
+            raise UsageError(f"--rate: expected a positive speed factor, but got {rate}")
+        self.seed = seed if seed is not None else random.SystemRandom().randrange(10_000)
+        self.mass_kg = (
+            mass_kg if mass_kg is not None else random.Random(self.seed).uniform(6800, 10800)
+        )
+        self.rate = rate
+        self.channel = f"vlsd-demo-{self.seed}"
+        model_path = model or str(DaemonConfig().model_path())
+        gate = read_metadata(model_path).get("gate", {})
+        self.config = DaemonConfig(
+            bus=BusConfig(interface="virtual", channel=self.channel),
+            truck=TruckConfig(accel_source=gate.get("accel_source", DEFAULT_ACCEL_SOURCE)),
+            model=model_path,
+            state_file=str(Path(tempfile.mkdtemp(prefix="vlsd-demo-")) / "state.json"),
+        )
+        try:
+            self.run = CycleRun(RunSpec(mass_kg=self.mass_kg, seed=self.seed))
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        self.truck_t_s = 0.0  # driving time of the latest frame sent
+        self._bus_rx: can.BusABC | None = None
+        self._daemon: Daemon | None = None
+        self._failure: list[BaseException] = []
+        self._worker: threading.Thread | None = None
+
+    @property
+    def published(self) -> Published | None:
+        return None if self._daemon is None else self._daemon.published
+
+    def start(self) -> None:
+        """Start the daemon on the virtual bus; return once it is ready (or raise its error)."""
+        bus_rx = self._bus_rx = can.Bus(interface="virtual", channel=self.channel)  # first
+        daemon = self._daemon = Daemon(self.config, bus=bus_rx)
+
+        def serve() -> None:
+            try:
+                daemon.run()
+            except BaseException as exc:  # reported in the caller's thread
+                self._failure.append(exc)
+
+        worker = self._worker = threading.Thread(target=serve, daemon=True)
+        worker.start()
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while not daemon.ready.wait(0.1):
+            if self._failure:
+                bus_rx.shutdown()
+                raise self._failure[0]
+            if not worker.is_alive() or time.monotonic() > deadline:
+                bus_rx.shutdown()
+                raise UsageError("the daemon did not become ready (see its log above)")
+
+    def _drive(self) -> None:
+        start_s = self.run.spec.start_s
+        with can.Bus(interface="virtual", channel=self.channel, preserve_timestamps=True) as bus:
+
+            def messages() -> Iterator[can.Message]:
+                for frame in self.run.frames():
+                    self.truck_t_s = frame[0] - start_s
+                    yield to_message(frame)
+
+            for _ in paced(bus, messages(), self.rate, keep_timestamps=True):
+                pass
+
+    def watch(self, poll_s: float = 0.25) -> Iterator[tuple[float, Published]]:
+        """Drive the cycle; yield (driving time, published) on each change of state or of the
+        rounded estimate, and every BEAT_S of driving."""
+        driver = threading.Thread(target=self._drive, daemon=True)
+        driver.start()
+        last: tuple[object, ...] = ()
+        next_beat = 0.0
+        while driver.is_alive():
+            time.sleep(poll_s)
+            p = self.published
+            if p is None:
+                continue
+            key = (p.state, None if p.mass_kg is None else round(p.mass_kg, -1))
+            if key != last or self.truck_t_s >= next_beat:
+                last = key
+                next_beat = self.truck_t_s + BEAT_S
+                yield self.truck_t_s, p
+
+    def stop(self) -> Published | None:
+        """Stop the daemon; the last published estimate."""
+        time.sleep(0.5)  # the last frames reach the daemon
+        if self._daemon is not None:
+            self._daemon.request_stop()
+        if self._worker is not None:
+            self._worker.join(10)
+        if self._bus_rx is not None:
+            self._bus_rx.shutdown()
+        return self.published
+
+
+__all__ = ["Demo"]
