@@ -7,6 +7,7 @@ loop (the simulator's `--send`, `vlsd replay --send` and `vlsd demo` all send th
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
@@ -62,16 +63,9 @@ def paced(
         if delay > 0:
             time.sleep(delay)
         if not msg.is_error_frame:
-            out = can.Message(
-                timestamp=msg.timestamp if keep_timestamps else 0.0,
-                arbitration_id=msg.arbitration_id,
-                is_extended_id=msg.is_extended_id,
-                is_remote_frame=msg.is_remote_frame,
-                is_fd=msg.is_fd,
-                bitrate_switch=msg.bitrate_switch,
-                dlc=msg.dlc,
-                data=msg.data,
-            )
+            out = copy.copy(msg)  # the frame as recorded, sent from here, stamped by the bus
+            out.timestamp = msg.timestamp if keep_timestamps else 0.0
+            out.channel, out.is_rx = None, False
             try:
                 bus.send(out)
             except (can.CanError, OSError) as exc:

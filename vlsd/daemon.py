@@ -46,7 +46,7 @@ from vlsd.publish import (
     published_status,
     rejection_between,
 )
-from vlsd.session import Session, SessionStats
+from vlsd.session import Session, SessionStats, metadata_mismatch
 from vlsd.statefile import held_mass_kg, load_state, save_state, state_from_published
 from vlsd.systemd import Notifier
 
@@ -84,13 +84,14 @@ def _check_truck_settings(cfg: DaemonConfig, gate: object, model_name: str) -> N
     key disagrees (the full check of the model against the pipeline follows in Session)."""
     if not isinstance(gate, dict):
         return
-    for key in ("top_gear", "accel_source"):
-        have = getattr(cfg.truck, key)
-        if key in gate and gate[key] != have:
-            raise ConfigError(
-                f"config: truck.{key}: expected {gate[key]!r} (the model {model_name} was "
-                f"trained with it), but got {have!r}"
-            )
+    settings = {k: getattr(cfg.truck, k) for k in ("top_gear", "accel_source") if k in gate}
+    mismatch = metadata_mismatch(gate, settings)
+    if mismatch is not None:
+        key, have, trained = mismatch
+        raise ConfigError(
+            f"config: truck.{key}: expected {trained!r} (the model {model_name} was "
+            f"trained with it), but got {have!r}"
+        )
 
 
 def format_published(p: Published) -> str:

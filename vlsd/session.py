@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -31,17 +31,29 @@ class WindowEstimate:
     reason: str | None  # None: used; else the activation rule's reason
 
 
-def check_model(model: LstmModel, spec: Mapping[str, Any], name: str = "model") -> None:
-    """Refuse (DataError, one line) a model whose metadata disagrees with the pipeline's spec,
-    comparing after a JSON round trip as `load_model(path, expect=...)` does."""
+def metadata_mismatch(
+    metadata: Mapping[str, Any], spec: Mapping[str, Any]
+) -> tuple[str, Any, Any] | None:
+    """The first key of `spec` whose value the model's metadata does not have, as (key, wanted,
+    have), comparing after a JSON round trip (tuples match lists, 10 matches 10.0); None when
+    all agree. The one comparison of a model against what runs it."""
     for key, wanted in spec.items():
         wanted_json = json.loads(json.dumps(wanted))
-        have = model.metadata.get(key)
+        have = metadata.get(key)
         if have != wanted_json:
-            raise DataError(
-                f"{name}: expected {key} {json.dumps(wanted_json)[:160]}, "
-                f"but the model has {json.dumps(have)[:160]}"
-            )
+            return key, wanted_json, have
+    return None
+
+
+def check_model(model: LstmModel, spec: Mapping[str, Any], name: str = "model") -> None:
+    """Refuse (DataError, one line) a model whose metadata disagrees with the pipeline's spec."""
+    mismatch = metadata_mismatch(model.metadata, spec)
+    if mismatch is not None:
+        key, wanted, have = mismatch
+        raise DataError(
+            f"{name}: expected {key} {json.dumps(wanted)[:160]}, "
+            f"but the model has {json.dumps(have)[:160]}"
+        )
 
 
 @dataclass(frozen=True)
@@ -84,7 +96,7 @@ class Session:
         held_mass_kg: float | None = None,
     ) -> None:
         config = pipeline_config or PipelineConfig()
-        check_model(model, config.spec())
+        check_model(model, config.spec())  # again after from_path: cheap, and Session(model) too
         self.model = model
         self.config = config
         self._pipeline = Pipeline(config)
@@ -104,7 +116,8 @@ class Session:
     ) -> Session:
         """Load the model file, refusing it if it does not fit the pipeline."""
         config = pipeline_config or PipelineConfig()
-        model = load_model(str(path), expect=config.spec())
+        model = load_model(str(path))
+        check_model(model, config.spec(), f"model {path}")
         return cls(model, config, aggregate_config, held_mass_kg)
 
     def feed(self, msg: can.Message) -> list[tuple[WindowEstimate, Published]]:
@@ -147,26 +160,18 @@ class Session:
     def stats(self) -> SessionStats:
         p = self._pipeline.stats()
         agg = self._aggregator
-        events = Counter(p.events) + self._not_fed
+        counts: dict[str, Any] = {f.name: getattr(p, f.name) for f in fields(p)}
+        counts["events"] = Counter(dict(sorted((p.events + self._not_fed).items())))
+        by_count = sorted(agg.rejections.items(), key=lambda kv: (-kv[1], kv[0]))
         return SessionStats(
             messages=self._messages,
-            frames=p.frames,
-            samples_accepted=p.samples_accepted,
-            windows=p.windows,
             windows_used=agg.windows_used_total,
             hop_len=self.config.hop_len,
-            rejections=p.rejections,
-            activation_rejections=Counter(
-                dict(sorted(agg.rejections.items(), key=lambda kv: (-kv[1], kv[0])))
-            ),
-            events=Counter(dict(sorted(events.items()))),
-            transport=p.transport,
+            activation_rejections=Counter(dict(by_count)),
             loading_stops=agg.loading_stops,
-            reference_torque_nm=p.reference_torque_nm,
-            reference_torque_source=p.reference_torque_source,
-            last_t_s=p.last_t_s,
             published=agg.current(),
+            **counts,
         )
 
 
-__all__ = ["Session", "SessionStats", "WindowEstimate", "check_model"]
+__all__ = ["Session", "SessionStats", "WindowEstimate", "check_model", "metadata_mismatch"]
