@@ -5,6 +5,7 @@ J1939-81's self-configurable address range."""
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -50,7 +51,12 @@ def window_ends(frames: Iterator[Frame], config: PipelineConfig) -> list[float]:
 
 # A window after every accepted sample; acceleration from VDC2 and EC1's reference torque given,
 # so that every signal is there from the first frames.
-SHORT = {"window_s": 0.2, "hop_s": 0.1, "accel_source": "vdc2", "reference_torque_nm": 1000.0}
+SHORT: dict[str, Any] = {
+    "window_s": 0.2,
+    "hop_s": 0.1,
+    "accel_source": "vdc2",
+    "reference_torque_nm": 1000.0,
+}
 RESOLUTION_KMH = 1 / 256  # CCVS1 wheel-based vehicle speed (SPN 84)
 
 
@@ -64,7 +70,7 @@ RESOLUTION_KMH = 1 / 256  # CCVS1 wheel-based vehicle speed (SPN 84)
     ],
 )
 def test_gate_takes_60_to_95_kmh_inclusive(speed_kmh: float, accepted: bool) -> None:
-    ends = window_ends(steady(speed_kmh, 2.0), PipelineConfig(**SHORT))  # type: ignore[arg-type]
+    ends = window_ends(steady(speed_kmh, 2.0), PipelineConfig(**SHORT))
     assert (len(ends) > 10) is accepted and (len(ends) == 0) is not accepted, ends
 
 
@@ -88,7 +94,7 @@ def test_a_signal_is_fresh_exactly_at_its_staleness_limit_and_stale_just_after(
     group, limit = STALENESS[signal]
     # Only `signal` keeps its default limit; the others of its group may age.
     relaxed = {k: (v if k == signal else 5.0) for k, v in PipelineConfig().staleness_s.items()}
-    config = PipelineConfig(**SHORT, staleness_s=relaxed)  # type: ignore[arg-type]
+    config = PipelineConfig(**SHORT, staleness_s=relaxed)
     ticks = window_ends(steady(80.0, 1.5), config)
     # A sample time t where the last frame at t - limit is exactly `limit` old in floating point.
     exact = [
