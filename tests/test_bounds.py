@@ -74,24 +74,23 @@ def test_gate_takes_60_to_95_kmh_inclusive(speed_kmh: float, accepted: bool) -> 
     assert (len(ends) > 10) is accepted and (len(ends) == 0) is not accepted, ends
 
 
-#: Required signal -> (its group, how old it may get in s): about three periods of the group on a
-#: real truck, never less than 0.15 s.
-STALENESS = {
-    "speed_mps": ("CCVS1", 0.35),
-    "brake_switch": ("CCVS1", 0.35),
-    "accel_mps2": ("VDC2", 0.15),
-    "engine_speed_rpm": ("EEC1", 0.15),
-    "actual_torque_pct": ("EEC1", 0.15),
-    "pedal_pct": ("EEC2", 0.25),
-    "current_gear": ("ETC2", 0.35),
-}
-
-
-@pytest.mark.parametrize("signal", list(STALENESS))
+# Each required signal, the group that carries it and how old it may get: about three periods of
+# the group on a real truck, never less than 0.15 s.
+@pytest.mark.parametrize(
+    ("signal", "group", "limit"),
+    [
+        ("speed_mps", "CCVS1", 0.35),
+        ("brake_switch", "CCVS1", 0.35),
+        ("accel_mps2", "VDC2", 0.15),
+        ("engine_speed_rpm", "EEC1", 0.15),
+        ("actual_torque_pct", "EEC1", 0.15),
+        ("pedal_pct", "EEC2", 0.25),
+        ("current_gear", "ETC2", 0.35),
+    ],
+)
 def test_a_signal_is_fresh_exactly_at_its_staleness_limit_and_stale_just_after(
-    signal: str,
+    signal: str, group: str, limit: float
 ) -> None:
-    group, limit = STALENESS[signal]
     # Only `signal` keeps its default limit; the others of its group may age.
     relaxed = {k: (v if k == signal else 5.0) for k, v in PipelineConfig().staleness_s.items()}
     config = PipelineConfig(**SHORT, staleness_s=relaxed)
