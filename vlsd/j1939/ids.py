@@ -35,7 +35,7 @@ def parse_id(can_id: int) -> J1939Id:
     pf = (can_id >> 16) & 0xFF
     dp_edp = (can_id >> 24) & 0x03
     priority = (can_id >> 26) & 0x07
-    if pf < 240:  # is_pdu1, inline: this runs for every frame
+    if is_pdu1(pf << 8):
         return J1939Id(priority, (dp_edp << 16) | (pf << 8), sa, ps)
     return J1939Id(priority, (dp_edp << 16) | (pf << 8) | ps, sa, GLOBAL)
 
