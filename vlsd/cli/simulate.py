@@ -6,6 +6,7 @@ import argparse
 import csv
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from vlsd.errors import UsageError, check_writable
@@ -13,8 +14,10 @@ from vlsd.progress import Progress
 from vlsd.sim.drivers import Manoeuvre, training_grid
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import open_bus, play, supported_suffix, write_log
+from vlsd.sim.road import parse_road
 from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, Run, RunSpec
 from vlsd.sim.truck import Truck
+from vlsd.sim.wind import parse_wind
 from vlsd.truck import REFERENCE_TRUCK
 
 SCENARIOS = ("cycle", "manoeuvre", "grid")
@@ -47,6 +50,19 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-accs", action="store_true", help="no ACCS group")
     p.add_argument("--grade-pct", type=float, default=0.0, help="constant road grade in %%")
     p.add_argument("--wind-mps", type=float, default=0.0, help="head wind in m/s")
+    p.add_argument(
+        "--road",
+        metavar="SPEC",
+        help="road profile: flat, grade:G (%%), hills:A:L (amplitude %%, wavelength m), "
+        "pass:G[:L] (climb and descent at G %%, each L m), or FILE.csv "
+        "(distance_m,grade_pct or distance_m,altitude_m); seeded by --seed",
+    )
+    p.add_argument(
+        "--wind",
+        metavar="SPEC",
+        help="wind: calm, head:V, tail:V (m/s), or gusts:MEAN:SIGMA[:TAU] (head wind MEAN m/s "
+        "with first-order Gauss-Markov gusts of sd SIGMA m/s, time constant TAU s, default 2)",
+    )
     p.add_argument("--ec1-length", type=int, default=40, help="EC1 payload size (34, 39, 40)")
     g = p.add_argument_group("manoeuvre")
     g.add_argument("--initial-speed-kmh", type=float, default=80.0)
@@ -65,8 +81,45 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_do_simulate)
 
 
+def _road_and_wind(
+    args: argparse.Namespace, seed: int
+) -> tuple[Callable[[float], float] | None, float, Callable[[float], float] | None]:
+    """(grade of distance, constant head wind, varying head wind) from --road/--wind or the
+    older --grade-pct/--wind-mps."""
+    grade: Callable[[float], float] | None = None
+    if args.road is not None:
+        if args.grade_pct:
+            raise UsageError(
+                f"--road: expected either --road or --grade-pct, but got both "
+                f"({args.road!r} and {args.grade_pct:g})"
+            )
+        try:
+            grade = parse_road(args.road, seed)
+        except ValueError as exc:
+            raise UsageError(f"--road: {exc}") from None
+    elif args.grade_pct:
+        grade_rad = math.atan(args.grade_pct / 100.0)
+        grade = lambda _d: grade_rad  # noqa: E731
+    wind_mps, wind = args.wind_mps, None
+    if args.wind is not None:
+        if args.wind_mps:
+            raise UsageError(
+                f"--wind: expected either --wind or --wind-mps, but got both "
+                f"({args.wind!r} and {args.wind_mps:g})"
+            )
+        try:
+            parsed = parse_wind(args.wind, seed)
+        except ValueError as exc:
+            raise UsageError(f"--wind: {exc}") from None
+        if isinstance(parsed, float):
+            wind_mps = parsed
+        else:
+            wind = parsed
+    return grade, wind_mps, wind
+
+
 def _spec(args: argparse.Namespace, mass_kg: float, seed: int) -> RunSpec:
-    grade_rad = math.atan(args.grade_pct / 100.0)
+    grade, wind_mps, wind = _road_and_wind(args, seed)
     try:
         sensors = SensorConfig(
             gearbox=args.gearbox,
@@ -74,7 +127,7 @@ def _spec(args: argparse.Namespace, mass_kg: float, seed: int) -> RunSpec:
             accs=not args.no_accs,
             ec1_length=args.ec1_length,
         )
-        Truck(REFERENCE_TRUCK, mass_kg)  # validates the mass
+        Truck(REFERENCE_TRUCK, mass_kg, wind_mps=wind_mps)  # validates mass and wind
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     return RunSpec(
@@ -82,8 +135,9 @@ def _spec(args: argparse.Namespace, mass_kg: float, seed: int) -> RunSpec:
         seed=seed,
         sensors=sensors,
         background=args.background,
-        grade=(lambda _d: grade_rad) if args.grade_pct else None,
-        wind_mps=args.wind_mps,
+        grade=grade,
+        wind_mps=wind_mps,
+        wind=wind,
     )
 
 

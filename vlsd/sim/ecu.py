@@ -15,8 +15,6 @@ from dataclasses import dataclass
 from vlsd.sim.truck import TruckState
 from vlsd.truck import TruckParams
 
-G = 9.80665
-
 
 @dataclass(frozen=True)
 class SensorConfig:
@@ -61,12 +59,21 @@ class Ecus:
         self.config = config
         self.rng = rng
         self.ref_nm = params.reference_torque_nm
+        self._g = params.gravity_mps2
         self.accel_bias = rng.gauss(0.0, config.accel_bias_sigma_mps2)
         self.torque_gain = 1.0 + rng.gauss(0.0, config.torque_run_bias)
 
     def _sensed_accel(self, s: TruckState, noise: float) -> float:
-        # A longitudinal accelerometer senses specific force: dv/dt plus gravity along the road.
-        return s.accel_mps2 + G * math.sin(s.grade_rad) + self.accel_bias + self.rng.gauss(0, noise)
+        # A longitudinal accelerometer senses specific force, not acceleration: dv/dt plus the
+        # component of gravity along the road, g sin(grade) (uphill positive; standing on a hill
+        # it reads g sin(grade)). The wheel-speed derivative sees dv/dt alone. Same g as the
+        # physics, so that their difference is exactly the grade term.
+        return (
+            s.accel_mps2
+            + self._g * math.sin(s.grade_rad)
+            + self.accel_bias
+            + self.rng.gauss(0, noise)
+        )
 
     def eec1(self, s: TruckState) -> dict[str, float | None]:
         cfg = self.config

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import math
 import random
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -37,6 +38,8 @@ TRUTH_COLUMNS = (
     "clutch_engaged",
     "parking_brake",
     "window",
+    "grade_pct",
+    "wind_mps",
 )
 
 
@@ -49,8 +52,11 @@ class RunSpec:
     params: TruckParams = REFERENCE_TRUCK
     sensors: SensorConfig = field(default_factory=SensorConfig)
     background: bool = False
-    grade: Callable[[float], float] | None = None
-    wind_mps: float = 0.0
+    grade: Callable[[float], float] | None = (
+        None  # distance (m) -> grade angle (rad), vlsd.sim.road
+    )
+    wind_mps: float = 0.0  # constant head wind (negative: tail wind)
+    wind: Callable[[float], float] | None = None  # time (s) -> head wind (m/s), vlsd.sim.wind
     start_s: float = DEFAULT_START_S
 
 
@@ -67,6 +73,7 @@ class Run:
             spec.mass_kg,
             grade=spec.grade,
             wind_mps=spec.wind_mps,
+            wind=spec.wind,
             auto_shift=self.auto_shift,
         )
         self.ecus = Ecus(spec.params, spec.sensors, self.rng)
@@ -124,6 +131,8 @@ class Run:
                 int(s.clutch_engaged and not s.shifting),
                 int(parked),
                 self.window(t_s),
+                100.0 * math.tan(s.grade_rad),
+                s.wind_mps,
             )
         )
 
