@@ -10,6 +10,8 @@ import argparse
 import sys
 from typing import TYPE_CHECKING
 
+from vlsd.cli import COMMANDS
+
 if TYPE_CHECKING:
     from vlsd.aggregate import Published
 
@@ -17,7 +19,7 @@ if TYPE_CHECKING:
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
-        help="simulated truck + daemon on a virtual bus, estimate beside the truth",
+        help=COMMANDS["demo"][1],
         description=__doc__,
     )
     p.add_argument("--mass-kg", type=float, help="truck mass (default: a random load)")

@@ -6,13 +6,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from vlsd.cli import COMMANDS
 from vlsd.errors import UsageError
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
-        help="judge models on the tailored WLTC test cycle (T1-T6, 21 masses)",
+        help=COMMANDS["evaluate"][1],
         description="Simulate the tailored WLTC class 2 at 21 masses (curb + 0..4000 kg), cut "
         "the windows T1-T6 and report, per network, the max |error| in each window over its "
         "mass range, for the LSTM and the RLS baseline. Writes evaluation.{md,json,png}.",

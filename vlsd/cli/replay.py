@@ -24,6 +24,7 @@ import can
 
 from vlsd import models
 from vlsd.aggregate import Published
+from vlsd.cli import COMMANDS
 from vlsd.errors import DataError, UsageError, check_writable
 from vlsd.logs import log_format
 from vlsd.model.file import read_metadata
@@ -35,7 +36,7 @@ from vlsd.session import Session, WindowEstimate
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "replay",
-        help="replay a CAN log through the estimator",
+        help=COMMANDS["replay"][1],
         description="Feed a recorded log (candump, ASC, BLF, TRC, MF4) through the daemon's "
         "pipeline, model and aggregation, as fast as it reads, and report every published "
         "estimate and why there is or is no estimate.",

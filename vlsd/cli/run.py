@@ -7,13 +7,14 @@ import logging
 import sys
 from dataclasses import replace
 
+from vlsd.cli import COMMANDS
 from vlsd.config import DaemonConfig, load_config, parse_config
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "run",
-        help="run the load-sensor daemon on a CAN bus",
+        help=COMMANDS["run"][1],
         description="Listen to a truck's J1939 bus, estimate the vehicle mass and broadcast it "
         "(CVW, PGN 65136, and VLSD_STATUS). Settings come from --config only (no "
         "/etc/can.conf, no CAN_* variables); the options below override them for quick use.",
