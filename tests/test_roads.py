@@ -22,7 +22,7 @@ from vlsd.sim.road import (
     parse_road,
     read_profile,
 )
-from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+from vlsd.sim.scenario import TRUTH_COLUMNS, ManoeuvreRun, RunSpec
 from vlsd.sim.truck import Truck
 from vlsd.sim.wind import GustyWind, parse_wind
 from vlsd.truck import REFERENCE_TRUCK
@@ -268,16 +268,8 @@ def test_truth_appends_grade_and_wind_columns(tmp_path: Path) -> None:
     assert simulate(tmp_path / "flat.log") == 0
     with open(tmp_path / "flat.truth.csv", newline="") as f:
         header = next(csv.reader(f))
-    assert header[-3:] == ["window", "grade_pct", "wind_mps"]
-    assert header[:7] == [
-        "t_s",
-        "run_t_s",
-        "mass_kg",
-        "speed_mps",
-        "accel_mps2",
-        "gear",
-        "grade_rad",
-    ]
+    assert header == list(TRUTH_COLUMNS)
+    assert header.index("window") == 13 and header[-2:] == ["grade_pct", "wind_mps"]
     rows = truth(tmp_path / "flat.log")
     assert {(r["grade_pct"], r["wind_mps"]) for r in rows} == {("0.0", "0.0")}
 

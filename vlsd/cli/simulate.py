@@ -8,6 +8,7 @@ import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from vlsd.errors import UsageError, check_writable
 from vlsd.progress import Progress
@@ -21,6 +22,7 @@ from vlsd.sim.wind import parse_wind
 from vlsd.truck import REFERENCE_TRUCK
 
 SCENARIOS = ("cycle", "manoeuvre", "grid")
+T = TypeVar("T")
 
 
 def add_bus_options(parser: argparse.ArgumentParser) -> None:
@@ -86,36 +88,32 @@ def _road_and_wind(
 ) -> tuple[Callable[[float], float] | None, float, Callable[[float], float] | None]:
     """(grade of distance, constant head wind, varying head wind) from --road/--wind or the
     older --grade-pct/--wind-mps."""
+    for flag, spec, older, value in (
+        ("--road", args.road, "--grade-pct", args.grade_pct),
+        ("--wind", args.wind, "--wind-mps", args.wind_mps),
+    ):
+        if spec is not None and value:
+            raise UsageError(
+                f"{flag}: expected either {flag} or {older}, but got both ({spec!r} and {value:g})"
+            )
     grade: Callable[[float], float] | None = None
     if args.road is not None:
-        if args.grade_pct:
-            raise UsageError(
-                f"--road: expected either --road or --grade-pct, but got both "
-                f"({args.road!r} and {args.grade_pct:g})"
-            )
-        try:
-            grade = parse_road(args.road, seed)
-        except ValueError as exc:
-            raise UsageError(f"--road: {exc}") from None
+        grade = _parsed("--road", parse_road, args.road, seed)
     elif args.grade_pct:
         grade_rad = math.atan(args.grade_pct / 100.0)
         grade = lambda _d: grade_rad  # noqa: E731
-    wind_mps, wind = args.wind_mps, None
-    if args.wind is not None:
-        if args.wind_mps:
-            raise UsageError(
-                f"--wind: expected either --wind or --wind-mps, but got both "
-                f"({args.wind!r} and {args.wind_mps:g})"
-            )
-        try:
-            parsed = parse_wind(args.wind, seed)
-        except ValueError as exc:
-            raise UsageError(f"--wind: {exc}") from None
-        if isinstance(parsed, float):
-            wind_mps = parsed
-        else:
-            wind = parsed
-    return grade, wind_mps, wind
+    if args.wind is None:
+        return grade, args.wind_mps, None
+    wind = _parsed("--wind", parse_wind, args.wind, seed)
+    return (grade, wind, None) if isinstance(wind, float) else (grade, 0.0, wind)
+
+
+def _parsed(flag: str, parse: Callable[[str, int], T], spec: str, seed: int) -> T:
+    """`parse(spec, seed)`, its ValueError a usage error naming `flag`."""
+    try:
+        return parse(spec, seed)
+    except ValueError as exc:
+        raise UsageError(f"{flag}: {exc}") from None
 
 
 def _spec(args: argparse.Namespace, mass_kg: float, seed: int) -> RunSpec:
