@@ -18,7 +18,7 @@ ENGINE_J = P.engine_inertia_kgm2 + P.gearbox_inertia_kgm2
 
 
 def mu(mass_kg: float) -> float:
-    """VECTO's rolling-resistance formula for truck.md's tyres (40 % on the front axle)."""
+    """VECTO's rolling-resistance formula for the reference tyres (40 % on the front axle)."""
     w = mass_kg * G
     front = 0.4 * 0.0065 * (0.4 * w / (2 * 20850.0)) ** -0.1
     rear = 0.6 * 0.0075 * (0.6 * w / (4 * 20850.0)) ** -0.1
@@ -70,7 +70,7 @@ def balance(truck: Truck, e0: float) -> tuple[float, float]:
     return books - stored, s.engine_work_j
 
 
-def test_rolling_resistance_matches_the_design_notes() -> None:
+def test_rolling_resistance_is_vectos_formula_for_the_reference_tyres() -> None:
     assert P.rolling_resistance_coefficient(6800.0) == pytest.approx(0.0076, abs=5e-5)
     assert P.rolling_resistance_coefficient(10800.0) == pytest.approx(0.0072, abs=5e-5)
     assert P.rolling_resistance_coefficient(8000.0) == pytest.approx(mu(8000.0), rel=1e-12)
