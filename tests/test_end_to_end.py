@@ -11,12 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import vlsd.sim.scenario
+import vlsd.demo
 from vlsd import models
 from vlsd.cli import main
 from vlsd.model import load_model
 from vlsd.pipeline import PipelineConfig
 from vlsd.sim.cycle import SpeedTrace, tailored_wltc
+from vlsd.sim.scenario import CycleRun
 
 TOLERANCE_PCT = 2.5
 
@@ -54,9 +55,7 @@ def test_demo_on_a_minute_of_the_cycle_publishes_the_truth(
     cycle = tailored_wltc()
     minute = (cycle.t_s >= 1500.0) & (cycle.t_s <= 1560.0)
     trace = SpeedTrace(cycle.t_s[minute] - 1500.0, cycle.speed_mps[minute])
-    monkeypatch.setattr(
-        vlsd.sim.scenario, "CycleRun", functools.partial(vlsd.sim.scenario.CycleRun, trace=trace)
-    )
+    monkeypatch.setattr(vlsd.demo, "CycleRun", functools.partial(CycleRun, trace=trace))
     assert main(["demo", "--mass-kg", "9000", "--seed", "1"]) == 0
     out = capsys.readouterr().out
     assert "tailored WLTC (60 s)" in out  # the short drive, not the whole cycle
