@@ -30,6 +30,7 @@ from vlsd.truck import REFERENCE_TRUCK
 
 CURB_KG = REFERENCE_TRUCK.curb_mass_kg
 VALIDATION_EVERY = 8  # 1 run in 8 -> 495 of 3,960, as in the paper
+CONDITIONS = ("flat", "random")
 
 
 def range_masses(range_t: float, count: int = 9) -> list[float]:
@@ -54,6 +55,42 @@ class DatasetSpec:
     pedal_jitter: bool = True
     lead_in_s: tuple[float, float] = (1.0, 4.0)
     sensors: SensorConfig = field(default_factory=SensorConfig)
+    # "flat": the paper's flat road in still air. "random": each run on its own road and wind
+    # (`run_conditions`), so the network cannot take "flat and calm" as a prior (issue 9).
+    conditions: str = "flat"
+
+    def __post_init__(self) -> None:
+        if self.conditions not in CONDITIONS:
+            raise ValueError(
+                f"Expected conditions one of {', '.join(CONDITIONS)}, but got {self.conditions!r}."
+            )
+
+    def run_conditions(self, k: int) -> tuple[str, str]:
+        """(road, wind) specs (`vlsd.sim.road`, `vlsd.sim.wind`) of run `k`, drawn from the seed.
+
+        "random": a constant grade within +-5 % (the motorway design limit), rolling hills of
+        1-4 % amplitude and 300-2,000 m wavelength, or flat, each a third of the runs; then calm
+        air, a constant head or tail wind up to 8 m/s, or gusts (mean up to +-6 m/s, sigma
+        0.5-2 m/s), each a third."""
+        if self.conditions == "flat":
+            return "flat", "calm"
+        rng = random.Random(f"conditions:{self.seed}:{k}")
+        kind = rng.randrange(3)
+        if kind == 0:
+            road = f"grade:{rng.uniform(-5.0, 5.0):.3f}"
+        elif kind == 1:
+            road = f"hills:{rng.uniform(1.0, 4.0):.3f}:{rng.uniform(300.0, 2000.0):.0f}"
+        else:
+            road = "flat"
+        kind = rng.randrange(3)
+        if kind == 0:
+            wind = "calm"
+        elif kind == 1:
+            v = rng.uniform(-8.0, 8.0)
+            wind = f"head:{v:.2f}" if v >= 0 else f"tail:{-v:.2f}"
+        else:
+            wind = f"gusts:{rng.uniform(-6.0, 6.0):.2f}:{rng.uniform(0.5, 2.0):.2f}"
+        return road, wind
 
     def runs(self) -> list[tuple[float, int, Manoeuvre, float, bool]]:
         """(mass_kg, seed, manoeuvre, lead_in_s, is_validation) for every run, in a fixed order."""
@@ -124,13 +161,33 @@ def digest(spec: DatasetSpec, config: PipelineConfig) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
+def road_and_wind_spec(
+    mass_kg: float, seed: int, road: str, wind: str, road_seed: int | None = None, **kw: object
+) -> RunSpec:
+    """A `RunSpec` on the road and in the wind of two specs (`vlsd.sim.road`, `vlsd.sim.wind`),
+    the hills and gusts placed by `road_seed` (default: the run's `seed`)."""
+    from vlsd.sim.road import parse_road
+    from vlsd.sim.wind import parse_wind
+
+    road_seed = seed if road_seed is None else road_seed
+    w = parse_wind(wind, road_seed)
+    return RunSpec(
+        mass_kg=mass_kg,
+        seed=seed,
+        grade=parse_road(road, road_seed),
+        wind_mps=w if isinstance(w, float) else 0.0,
+        wind=None if isinstance(w, float) else w,
+        **kw,  # type: ignore[arg-type]
+    )
+
+
 def _one_run(
-    args: tuple[float, int, Manoeuvre, float, SensorConfig, PipelineConfig],
+    args: tuple[float, int, Manoeuvre, float, SensorConfig, PipelineConfig, str, str],
 ) -> tuple[list[np.ndarray], dict[str, int]]:
-    mass, seed, manoeuvre, lead_in_s, sensors, config = args
+    mass, seed, manoeuvre, lead_in_s, sensors, config, road, wind = args
     from vlsd.sim.scenario import ManoeuvreRun
 
-    spec = RunSpec(mass_kg=mass, seed=seed, sensors=sensors)
+    spec = road_and_wind_spec(mass, seed, road, wind, sensors=sensors)
     run: Run = ManoeuvreRun(spec, manoeuvre, lead_in_s=lead_in_s)
     windows, pipeline = windows_of(run.frames(), config)
     return [w.x for w in windows], dict(pipeline.stats().rejections)
@@ -156,7 +213,10 @@ def build(
     if cache and path.exists():
         return load(path, key)
     runs = spec.runs()
-    jobs = [(mass, seed, m, lead, spec.sensors, config) for mass, seed, m, lead, _v in runs]
+    jobs = [
+        (mass, seed, m, lead, spec.sensors, config, *spec.run_conditions(k))
+        for k, (mass, seed, m, lead, _v) in enumerate(runs)
+    ]
     xs: list[np.ndarray] = []
     ys: list[float] = []
     run_ids: list[int] = []

@@ -6,30 +6,46 @@ exactly at the paper's times. For each network the maximum |error| (%) in each w
 masses of its own range is reported (the paper's Figures 8-11). T4-T6 include braking and speeds
 below 60 km/h that the daemon's gate rejects; like the paper, the evaluation still judges them, and
 says which windows the gate would have refused.
+
+Roads and weather (issue 9). The same protocol runs under `Condition`s: the tailored WLTC on the
+flat road in still air (the paper's setting, the top-level `table`), on rolling hills, on
+constant grades and in head or tail wind. Each condition's hills (phase and wavelength) and gusts
+are drawn from the evaluation seed offset by `ROAD_SEED_OFFSET`, so they are never those of a
+training run. Per condition: the T1-T6 table, and the *published* estimate as the daemon makes it
+(`Session`: the daemon's pipeline and gate, the model, the aggregation) over the whole cycle:
+when its first value came and its worst error at every moment after that.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import random
+import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from vlsd.dataset import road_and_wind_spec
 from vlsd.model.runtime import LstmModel
 from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.progress import Progress
-from vlsd.rls import RlsMassEstimator
+from vlsd.rls import RlsMassEstimator, RlsMassGradeEstimator
 from vlsd.sim.cycle import TEST_WINDOWS
-from vlsd.sim.scenario import CycleRun, RunSpec
+from vlsd.sim.scenario import CycleRun
 from vlsd.truck import REFERENCE_TRUCK
 
 TEST_MASSES = tuple(REFERENCE_TRUCK.curb_mass_kg + 200.0 * k for k in range(21))
 FLAGGED = ("braking", "speed_low", "speed_high")
+# The issue's conditions, in its order; `vlsd evaluate --conditions` defaults to all of them.
+CONDITIONS = ("flat", "hills1.5", "hills3", "grade+2", "grade-2", "head5", "tail5")
+ROAD_SEED_OFFSET = 7_000_001  # evaluation roads and winds: never a training run's seed
+HILL_WAVELENGTHS_M = (500.0, 1500.0)  # each test cycle's hills: a wavelength drawn in this range
+_CONDITION = re.compile(r"^(flat|hills|grade|head|tail|gusts)([-+]?\d+(?:\.\d+)?)?$")
 
 
 @dataclass
@@ -41,32 +57,147 @@ class TestWindow:
     reason: str
 
 
-def cycle_windows(mass_kg: float, config: PipelineConfig, seed: int = 0) -> list[TestWindow]:
-    """The T1-T6 windows of one simulated test cycle, cut from the pipeline's windows."""
-    spec = RunSpec(mass_kg=mass_kg, seed=seed)
+@dataclass(frozen=True)
+class Condition:
+    """A road and a wind for the test cycle, by name: `flat`, `hillsA` (rolling hills of
+    amplitude A %), `gradeG` (constant G %, signed), `headV` / `tailV` (constant wind, m/s) or
+    `gustsV` (head wind V m/s, signed, with 1.5 m/s gusts)."""
+
+    name: str
+
+    def __post_init__(self) -> None:
+        m = _CONDITION.match(self.name)
+        if not m or (m[1] == "flat") == (m[2] is not None):
+            raise ValueError(
+                "Expected a condition flat, hillsA, gradeG, headV, tailV or gustsV "
+                f"(e.g. {', '.join(CONDITIONS)}), but got {self.name!r}."
+            )
+
+    def specs(self, seed: int) -> tuple[str, str]:
+        """(road, wind) specs (`vlsd.sim.road`, `vlsd.sim.wind`) of one test cycle."""
+        m = _CONDITION.match(self.name)
+        assert m is not None
+        kind, value = m[1], float(m[2] or 0.0)
+        if kind == "hills":
+            wavelength = random.Random(f"hills:{seed}").uniform(*HILL_WAVELENGTHS_M)
+            return f"hills:{value:g}:{wavelength:.0f}", "calm"
+        if kind == "grade":
+            return f"grade:{value:g}", "calm"
+        if kind in ("head", "tail"):
+            return "flat", f"{kind}:{value:g}"
+        if kind == "gusts":
+            return "flat", f"gusts:{value:g}:1.5"
+        return "flat", "calm"
+
+
+@dataclass
+class PublishedRun:
+    """The published estimate of one test cycle (one model, one mass), as the daemon makes it."""
+
+    mass_kg: float
+    first_s: float | None  # cycle time of the first published value (None: never)
+    first_gated_s: float | None  # seconds of gated driving by then
+    worst_pct: float | None  # worst |error| % of every published value after the first
+    final_kg: float | None
+
+
+@dataclass
+class CycleResult:
+    """One test cycle: its T1-T6 windows per pipeline setting, its published runs per model."""
+
+    mass_kg: float
+    windows: dict[str, list[TestWindow]] = field(default_factory=dict)
+    published: dict[str, PublishedRun] = field(default_factory=dict)
+
+
+def _window_pipeline(config: PipelineConfig) -> Pipeline:
+    """The evaluation's pipeline: a window at every sample, the paper's T4-T6 only flagged."""
+    settings = {**config.to_dict(), "hop_s": 1.0 / config.sample_rate_hz, "flag_only": FLAGGED}
+    return Pipeline(PipelineConfig(**settings))
+
+
+def condition_cycle(
+    mass_kg: float,
+    configs: Mapping[str, PipelineConfig],
+    seed: int = 0,
+    condition: Condition = Condition("flat"),
+    published: Mapping[str, LstmModel] | None = None,
+) -> CycleResult:
+    """One simulated test cycle under `condition`: the T1-T6 windows cut by a pipeline of each
+    of `configs`, and the published estimate of each of `published` through a `Session`."""
+    import can
+
+    from vlsd.session import Session
+
+    road_seed = seed + ROAD_SEED_OFFSET
+    road, wind = condition.specs(road_seed)
+    spec = road_and_wind_spec(mass_kg, seed, road, wind, road_seed)
     run = CycleRun(spec)
-    cfg = PipelineConfig(**{**config.to_dict(), "hop_s": 1.0 / config.sample_rate_hz,
-                            "flag_only": FLAGGED})  # fmt: skip
-    pipeline = Pipeline(cfg)
-    wanted = {round(w.start_s * cfg.sample_rate_hz): w.name for w in TEST_WINDOWS}
-    found: dict[str, TestWindow] = {}
+    pipelines = {key: _window_pipeline(cfg) for key, cfg in configs.items()}
+    rate = {key: cfg.sample_rate_hz for key, cfg in configs.items()}
+    wanted = {key: {round(w.start_s * rate[key]): w.name for w in TEST_WINDOWS} for key in configs}
+    found: dict[str, dict[str, TestWindow]] = {key: {} for key in configs}
+    sessions = {
+        name: Session(m, PipelineConfig.for_model(m.metadata))
+        for name, m in (published or {}).items()
+    }
+    runs = {name: PublishedRun(mass_kg, None, None, None, None) for name in sessions}
     for t_s, can_id, data in run.frames():
-        for w in pipeline.feed(t_s, can_id, data):
-            k = round((w.t_start_s - spec.start_s) * cfg.sample_rate_hz)
-            if k in wanted:
-                found[wanted[k]] = TestWindow(mass_kg, wanted[k], w.x, tuple(sorted(w.flags)), "")
-    out = []
-    for tw in TEST_WINDOWS:
-        out.append(
-            found.get(tw.name)
+        for key, pipeline in pipelines.items():
+            for w in pipeline.feed(t_s, can_id, data):
+                k = round((w.t_start_s - spec.start_s) * rate[key])
+                if k in wanted[key]:
+                    name = wanted[key][k]
+                    found[key][name] = TestWindow(mass_kg, name, w.x, tuple(sorted(w.flags)), "")
+        if not sessions:
+            continue
+        msg = can.Message(timestamp=t_s, arbitration_id=can_id, data=data, is_extended_id=True)
+        for name, session in sessions.items():
+            for _estimate, pub in session.feed(msg):
+                _note(runs[name], session, pub.mass_kg, t_s - spec.start_s)
+    result = CycleResult(mass_kg, published=runs)
+    for key in configs:
+        result.windows[key] = [
+            found[key].get(tw.name)
             or TestWindow(mass_kg, tw.name, None, (), "gate closed inside the window")
+            for tw in TEST_WINDOWS
+        ]
+    return result
+
+
+def _note(run: PublishedRun, session: object, mass_kg: float | None, t_s: float) -> None:
+    if mass_kg is None:
+        return
+    from vlsd.session import Session
+
+    assert isinstance(session, Session)
+    if run.first_s is None:
+        run.first_s = round(t_s, 1)
+        run.first_gated_s = round(
+            session.stats().samples_accepted / session.config.sample_rate_hz, 1
         )
-    return out
+    err = abs(100.0 * (mass_kg - run.mass_kg) / run.mass_kg)
+    run.worst_pct = round(max(run.worst_pct or 0.0, err), 2)
+    run.final_kg = round(mass_kg, 1)
+
+
+def cycle_windows(mass_kg: float, config: PipelineConfig, seed: int = 0) -> list[TestWindow]:
+    """The T1-T6 windows of one simulated test cycle (flat road), cut from the pipeline's
+    windows."""
+    return condition_cycle(mass_kg, {"": config}, seed).windows[""]
 
 
 def _job(args: tuple[float, dict[str, Any], int]) -> list[TestWindow]:
     mass, cfg, seed = args
     return cycle_windows(mass, PipelineConfig(**cfg), seed)
+
+
+def _condition_job(
+    args: tuple[float, dict[str, dict[str, Any]], int, str, dict[str, LstmModel]],
+) -> CycleResult:
+    mass, cfgs, seed, condition, models = args
+    configs = {key: PipelineConfig(**c) for key, c in cfgs.items()}
+    return condition_cycle(mass, configs, seed, Condition(condition), models)
 
 
 def test_set(
@@ -77,17 +208,46 @@ def test_set(
     progress: bool | None = None,
 ) -> list[TestWindow]:
     jobs = [(m, config.to_dict(), seed * 1000 + k) for k, m in enumerate(masses)]
-    out: list[TestWindow] = []
+    return [w for ws in _pool(_job, jobs, workers, "test cycles", progress) for w in ws]
+
+
+def condition_set(
+    configs: Mapping[str, PipelineConfig],
+    condition: Condition,
+    masses: Sequence[float] = TEST_MASSES,
+    seed: int = 0,
+    published: Mapping[str, LstmModel] | None = None,
+    workers: int | None = None,
+    progress: bool | None = None,
+) -> list[CycleResult]:
+    """`condition_cycle` at every mass (seed `seed * 1000 + k` for the k-th, as `test_set`);
+    each model of `published` only at the masses of its own range."""
+    cfgs = {key: c.to_dict() for key, c in configs.items()}
+    jobs = []
+    for k, m in enumerate(masses):
+        mine = {n: model for n, model in (published or {}).items() if _in_range(m, model)}
+        jobs.append((m, cfgs, seed * 1000 + k, condition.name, mine))
+    label = f"test cycles, {condition.name}"
+    return list(_pool(_condition_job, jobs, workers, label, progress))
+
+
+def _in_range(mass_kg: float, model: LstmModel) -> bool:
+    lo, hi = mass_range(model)
+    return lo - 1 <= mass_kg <= hi + 1
+
+
+def _pool(fn: Any, jobs: list[Any], workers: int | None, label: str, progress: bool | None) -> Any:
+    out = []
     workers = workers or min(os.cpu_count() or 1, len(jobs))
-    with Progress(len(jobs), "test cycles", enabled=progress) as bar:
+    with Progress(len(jobs), label, enabled=progress) as bar:
         if workers > 1:
             with get_context("fork").Pool(workers) as pool:
-                for ws in pool.imap(_job, jobs):
-                    out.extend(ws)
+                for r in pool.imap(fn, jobs):
+                    out.append(r)
                     bar.update()
         else:
             for job in jobs:
-                out.extend(_job(job))
+                out.append(fn(job))
                 bar.update()
     return out
 
@@ -135,7 +295,12 @@ def evaluate(
     models: Mapping[str, LstmModel],
     windows: Sequence[TestWindow],
     rls: RlsMassEstimator | None = None,
+    accel_windows: Sequence[TestWindow] | None = None,
 ) -> dict[str, Any]:
+    """The T1-T6 table of `models` on `windows`; with `rls`, per model's range also the RLS
+    baselines: mass only (`RLS@`), mass and grade (`RLS+grade@`) and, given `accel_windows`
+    (the same cycles through a pipeline whose acceleration is the accelerometer), mass with the
+    grade the accelerometer measures (`RLS+accel grade@`)."""
     present = [w for w in windows if w.x is not None]
     estimates: dict[str, dict[tuple[float, str], float]] = {}
     ranges: dict[str, tuple[float, float]] = {}
@@ -153,6 +318,18 @@ def evaluate(
             r = RlsMassEstimator(initial_mass_kg=(lo + hi) / 2)
             estimates[key] = {(w.mass_kg, w.name): r.estimate_window(w.x) for w in present}  # type: ignore[arg-type]
             ranges[key] = (lo, hi)
+            grade = RlsMassGradeEstimator(initial_mass_kg=(lo + hi) / 2)
+            estimates[f"RLS+grade@{name}"] = _rls_estimates(grade, present)
+            ranges[f"RLS+grade@{name}"] = (lo, hi)
+            if accel_windows is not None:
+                measured = RlsMassGradeEstimator(
+                    initial_mass_kg=(lo + hi) / 2, grade_from="accelerometer"
+                )
+                accel_present = [w for w in accel_windows if w.x is not None]
+                estimates[f"RLS+accel grade@{name}"] = _rls_estimates(measured, accel_present)
+                ranges[f"RLS+accel grade@{name}"] = (lo, hi)
+    if accel_windows is not None:
+        windows = _common(windows, accel_windows)
     table = score(estimates, windows, ranges)
     flags = {
         f"{w.mass_kg:.0f}/{w.name}": list(w.flags) or w.reason
@@ -160,6 +337,119 @@ def evaluate(
         if w.flags or w.reason
     }
     return {"table": table, "estimates": _per_mass(estimates), "gate": flags}
+
+
+def _rls_estimates(
+    rls: RlsMassGradeEstimator, windows: Sequence[TestWindow]
+) -> dict[tuple[float, str], float]:
+    if not windows:
+        return {}
+    est = rls.estimate_windows(np.stack([w.x for w in windows if w.x is not None]))
+    return {(w.mass_kg, w.name): float(e) for w, e in zip(windows, est, strict=True)}
+
+
+def _common(windows: Sequence[TestWindow], others: Sequence[TestWindow]) -> list[TestWindow]:
+    """`windows`, missing (x None) where `others` lacks the same mass and window, so every
+    estimator is scored on the windows that all of them have."""
+    have = {(w.mass_kg, w.name) for w in others if w.x is not None}
+    return [
+        w
+        if (w.mass_kg, w.name) in have or w.x is None
+        else TestWindow(w.mass_kg, w.name, None, w.flags, "no accelerometer window")
+        for w in windows
+    ]
+
+
+def published_summary(
+    cycles: Sequence[CycleResult], models: Mapping[str, LstmModel]
+) -> dict[str, Any]:
+    """Per model, over the masses of its range: the worst published error after the first value,
+    how many cycles never published, and the latest first estimate (cycle time and gated s)."""
+    out: dict[str, Any] = {}
+    for name in models:
+        runs = [c.published[name] for c in cycles if name in c.published]
+        done = [r for r in runs if r.first_s is not None]
+        out[name] = {
+            "masses": len(runs),
+            "never": len(runs) - len(done),
+            "worst_pct": max((r.worst_pct or 0.0 for r in done), default=None),
+            "latest_first_s": max((r.first_s or 0.0 for r in done), default=None),
+            "latest_first_gated_s": max((r.first_gated_s or 0.0 for r in done), default=None),
+            "runs": {
+                f"{r.mass_kg:.0f}": {
+                    "first_s": r.first_s,
+                    "first_gated_s": r.first_gated_s,
+                    "worst_pct": r.worst_pct,
+                    "final_kg": r.final_kg,
+                }
+                for r in runs
+            },
+        }
+    return out
+
+
+def evaluate_conditions(
+    models: Mapping[str, LstmModel],
+    conditions: Sequence[Condition] | None = None,
+    masses: Sequence[float] = TEST_MASSES,
+    seed: int = 0,
+    rls: bool = True,
+    workers: int | None = None,
+    progress: bool | None = None,
+) -> dict[str, Any]:
+    """The protocol under each condition: T1-T6 tables of the models (grouped by the pipeline
+    each was trained behind) and, with `rls`, of the RLS baselines, and the published estimate
+    of every model. The top-level `table`, `estimates` and `gate` are the flat road's (or the
+    first condition's), as before conditions existed; `conditions` holds them all."""
+    conditions = [Condition(c) for c in CONDITIONS] if conditions is None else conditions
+    if not conditions:
+        raise ValueError("Expected at least one condition, but got none.")
+    by_config: dict[str, list[str]] = {}
+    configs: dict[str, PipelineConfig] = {}
+    for name, m in models.items():
+        cfg = PipelineConfig.for_model(m.metadata)
+        key = repr(cfg.spec())
+        by_config.setdefault(key, []).append(name)
+        configs[key] = cfg
+    if rls:
+        first = next(iter(configs.values()))
+        configs[ACCEL_KEY] = PipelineConfig(**{**first.to_dict(), "accel_source": "vdc2"})
+    per_condition: dict[str, Any] = {}
+    for cond in conditions:
+        cycles = condition_set(configs, cond, masses, seed, models, workers, progress)
+        part_all: dict[str, dict[str, Any]] = {"table": {}, "estimates": {}, "gate": {}}
+        for key, names in by_config.items():
+            part = evaluate(
+                {n: models[n] for n in names},
+                [w for c in cycles for w in c.windows[key]],
+                RlsMassEstimator() if rls else None,
+                [w for c in cycles for w in c.windows[ACCEL_KEY]] if rls else None,
+            )
+            for k in part_all:
+                part_all[k].update(part[k])
+        road, wind = cond.specs(seed * 1000 + ROAD_SEED_OFFSET)
+        per_condition[cond.name] = {
+            "road": road if not road.startswith("hills") else _hills_text(road),
+            "wind": wind,
+            **part_all,
+            "published": published_summary(cycles, models),
+        }
+    top = per_condition.get("flat") or next(iter(per_condition.values()))
+    return {
+        "table": top["table"],
+        "estimates": top["estimates"],
+        "gate": top["gate"],
+        "conditions": per_condition,
+    }
+
+
+ACCEL_KEY = "accelerometer"
+
+
+def _hills_text(road: str) -> str:
+    amplitude = road.split(":")[1]
+    lo, hi = HILL_WAVELENGTHS_M
+    return f"hills:{amplitude}:L, L drawn in {lo:g}-{hi:g} m per cycle"
 
 
 def _per_mass(estimates: Mapping[str, Mapping[tuple[float, str], float]]) -> dict[str, Any]:
@@ -170,12 +460,68 @@ def _per_mass(estimates: Mapping[str, Mapping[tuple[float, str], float]]) -> dic
 
 
 def markdown(result: Mapping[str, Any]) -> str:
+    lines = _table_markdown(result["table"])
+    lines.append("")
+    lines.append(
+        "Max |error| % over the test masses of each estimator's range; * the daemon's gate refuses "
+        "that window for some masses (braking or below 60 km/h)."
+    )
+    conditions = result.get("conditions") or {}
+    if not conditions:
+        return "\n".join(lines)
+    names = list(conditions)
+    models = list(next(iter(conditions.values()))["published"])
+    lines += [
+        "",
+        "Published estimate (the daemon's session: gate, model, aggregation), worst |error| % at "
+        "every moment after its first value over the masses of the model's range, and (in "
+        "brackets) the latest first estimate in seconds of gated driving:",
+        "",
+        "| published | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for model in models:
+        cells = []
+        for c in names:
+            pub = conditions[c]["published"][model]
+            cell = "–"
+            if pub["worst_pct"] is not None:
+                cell = f"{pub['worst_pct']:.2f} ({pub['latest_first_gated_s']:.0f} s)"
+            if pub["never"]:
+                cell += f", none at {pub['never']} of {pub['masses']}"
+            cells.append(cell)
+        lines.append(f"| {model} (published) | " + " | ".join(cells) + " |")
+    if len(names) < 2:
+        return "\n".join(lines)
+    estimators = list(conditions[names[0]]["table"])
+    lines += [
+        "",
+        "Worst |error| % of the acceleration windows T1-T3, per condition:",
+        "",
+        "| T1-T3 | " + " | ".join(names) + " |",
+        "|---|" + "---|" * len(names),
+    ]
+    for est in estimators:
+        cells = []
+        for c in names:
+            row = conditions[c]["table"].get(est, {})
+            worst = [row[t]["max_abs_error_pct"] for t in ("T1", "T2", "T3") if t in row]
+            cells.append("–" if not worst or None in worst else f"{max(worst):.2f}")
+        lines.append(f"| {est} (T1-T3) | " + " | ".join(cells) + " |")
+    for c in names:
+        cond = conditions[c]
+        lines += ["", f"### {c}: road {cond['road']}, wind {cond['wind']}", ""]
+        lines += _table_markdown(cond["table"])
+    return "\n".join(lines)
+
+
+def _table_markdown(table: Mapping[str, Any]) -> list[str]:
     names = [tw.name for tw in TEST_WINDOWS]
     lines = [
         "| estimator | " + " | ".join(names) + " |",
         "|---|" + "---|" * len(names),
     ]
-    for est, row in result["table"].items():
+    for est, row in table.items():
         cells = []
         for n in names:
             c = row[n]
@@ -185,12 +531,7 @@ def markdown(result: Mapping[str, Any]) -> str:
                 cell += "*"
             cells.append(cell)
         lines.append(f"| {est} | " + " | ".join(cells) + " |")
-    lines.append("")
-    lines.append(
-        "Max |error| % over the test masses of each estimator's range; * the daemon's gate refuses "
-        "that window for some masses (braking or below 60 km/h)."
-    )
-    return "\n".join(lines)
+    return lines
 
 
 def plot(result: Mapping[str, Any], path: str | Path) -> None:
@@ -201,7 +542,7 @@ def plot(result: Mapping[str, Any], path: str | Path) -> None:
 
     names = [tw.name for tw in TEST_WINDOWS]
     table = result["table"]
-    lstm = [k for k in table if not k.startswith("RLS@")]
+    lstm = [k for k in table if not k.startswith("RLS")]
     fig, axes = plt.subplots(1, len(lstm), figsize=(4 * len(lstm), 3.6), squeeze=False, sharey=True)
     for ax, name in zip(axes[0], lstm, strict=True):
         vals = [table[name][n]["max_abs_error_pct"] or 0.0 for n in names]
@@ -219,6 +560,41 @@ def plot(result: Mapping[str, Any], path: str | Path) -> None:
     plt.close(fig)
 
 
+def plot_conditions(result: Mapping[str, Any], path: str | Path) -> None:
+    """Per LSTM model: the worst T1-T3 error and the worst published error on each condition."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conditions = result["conditions"]
+    names = list(conditions)
+    first = conditions[names[0]]
+    lstm = [k for k in first["table"] if not k.startswith("RLS")]
+    fig, axes = plt.subplots(1, len(lstm), figsize=(4.5 * len(lstm), 3.8), squeeze=False,
+                             sharey=True)  # fmt: skip
+    x = np.arange(len(names))
+    for ax, name in zip(axes[0], lstm, strict=True):
+        t13 = []
+        pub = []
+        for c in names:
+            row = conditions[c]["table"][name]
+            vals = [row[t]["max_abs_error_pct"] for t in ("T1", "T2", "T3")]
+            t13.append(np.nan if None in vals else max(vals))
+            p = conditions[c]["published"][name]["worst_pct"]
+            pub.append(np.nan if p is None else p)
+        ax.bar(x - 0.2, t13, 0.4, label="T1-T3 worst")
+        ax.bar(x + 0.2, pub, 0.4, label="published worst")
+        ax.axhline(2.5, color="grey", lw=0.8, ls="--")
+        ax.set_xticks(x, names, rotation=45, ha="right")
+        ax.set_title(f"{name}: roads and wind")
+        ax.set_ylabel("max |error| %")
+        ax.legend(loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def write(result: Mapping[str, Any], out_dir: str | Path) -> dict[str, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -230,4 +606,7 @@ def write(result: Mapping[str, Any], out_dir: str | Path) -> dict[str, Path]:
     paths["json"].write_text(json.dumps(result, indent=1) + "\n")
     paths["md"].write_text(markdown(result) + "\n")
     plot(result, paths["png"])
+    if len(result.get("conditions") or {}) > 1:
+        paths["conditions_png"] = out / "evaluation-conditions.png"
+        plot_conditions(result, paths["conditions_png"])
     return paths

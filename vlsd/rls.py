@@ -497,4 +497,138 @@ class RlsMassEstimator:
         return out
 
 
-__all__ = ["DrivelineModel", "RlsConfig", "RlsMassEstimator", "butterworth2"]
+GRADE_FROM = ("estimate", "accelerometer")
+
+
+class RlsMassGradeEstimator:
+    """Mass and road grade together: RLS with multiple forgetting factors (Vahidi, Stefanopoulou
+    and Peng 2005, "Recursive least squares with forgetting for online estimation of vehicle mass
+    and road grade: theory and experiments", Vehicle System Dynamics 43(1), 31-55).
+
+    The longitudinal model with the grade θ (small angle: cos θ = 1), in the paper's linear form::
+
+        a + g * mu(m) = (F_net - m_rot * a) / m - g * sin(θ)
+        =>  y = phi1 * (1/m) + phi2 * sin(θ),  y = a + g mu,  phi1 = F_net - m_rot a,  phi2 = -g
+
+    Two stages, each a scalar RLS with its own forgetting factor on the residual left by the
+    other's latest value (the paper's multiple-forgetting method): the mass (1/m) forgets
+    slowly (`forgetting_mass`, it is constant over a trip), the grade fast (`forgetting_grade`,
+    it changes with the road). The mass stage updates only on excited samples (|a| >=
+    `min_accel_mps2`, as `RlsMassEstimator`); the grade stage on every sample. Signals, force
+    model, filters and their start at rest are `RlsMassEstimator`'s (its `net_force_n`,
+    `_filter_block`), so the two baselines differ only in the grade.
+
+    `grade_from="accelerometer"` does not estimate the grade but measures it: the window's
+    acceleration column must then be the accelerometer (VDC2 / ACCS: a pipeline with
+    `accel_source` vdc2 or accs), which senses a + g sin θ, while the wheel speed's derivative
+    gives a; their difference, through the same low-pass as the other signals, is g sin θ (plus
+    the accelerometer's offset, which this does not remove).
+
+    Defaults, tuned on 511 windows of training-grid manoeuvres on random roads and winds
+    (`DatasetSpec(range_t=4, masses=5, manoeuvre_stride=8, conditions="random", seed=3)`), never
+    on the test cycle: forgetting 0.95..1 for the grade, grade prior sd 1..5 %, mass prior sd 1
+    or 2 t, noise 0.006 or 0.024 m/s2. Forgetting the grade fastest (0.95), the tightest priors
+    and the larger noise gave the lowest RMS: 60 % (p95 43 %), against 117 % (p95 180 %) for the
+    mass-only `RlsMassEstimator` on the same windows. Within one 10-s window the grade and the
+    mass are told apart only by how the force and the acceleration vary together, which most
+    manoeuvre windows do too little for: the grade is found (a few tenths of a percent), the mass
+    much less well.
+    """
+
+    def __init__(
+        self,
+        params: TruckParams = REFERENCE_TRUCK,
+        initial_mass_kg: float | None = None,
+        mass_sd_kg: float = 1000.0,
+        grade_sd_pct: float = 1.0,
+        forgetting_mass: float = 0.995,
+        forgetting_grade: float = 0.95,
+        grade_from: str = "estimate",
+        noise_mps2: float = 0.024,
+        **kwargs: object,
+    ) -> None:
+        if grade_from not in GRADE_FROM:
+            raise ValueError(
+                f"Expected grade_from one of {', '.join(GRADE_FROM)}, but got {grade_from!r}."
+            )
+        for name, lam in (("forgetting_mass", forgetting_mass),
+                          ("forgetting_grade", forgetting_grade)):  # fmt: skip
+            if not 0.5 < lam <= 1.0:
+                raise ValueError(f"Expected {name} in (0.5, 1], but got {lam!r}.")
+        _check_positive("a mass sd", "kg", mass_sd_kg)
+        _check_positive("a grade sd", "%", grade_sd_pct)
+        _check_positive("noise_mps2", "m/s2", noise_mps2)
+        self.base = RlsMassEstimator(params, initial_mass_kg=initial_mass_kg, **kwargs)  # type: ignore[arg-type]
+        m0 = self.base.initial_mass_kg
+        self.initial_mass_kg = m0
+        self.p0 = ((mass_sd_kg / m0**2) ** 2, (grade_sd_pct / 100.0) ** 2)
+        self.forgetting = (float(forgetting_mass), float(forgetting_grade))
+        self.grade_from = grade_from
+        self.r = noise_mps2**2
+        self.window_grades = np.zeros(0)  # sin θ at each window's end, set by estimate_windows
+
+    def estimate_window(self, x: np.ndarray) -> float:
+        """The mass (kg) at the end of one window (T, F), from the prior."""
+        return float(self.estimate_windows(np.asarray(x, dtype=np.float64)[None])[0])
+
+    def estimate_windows(self, xs: np.ndarray) -> np.ndarray:
+        """Final mass estimates (kg) of windows (N, T, F), each from the prior; the grade
+        (sin θ) at each window's end goes to `window_grades`. Non-finite values are taken as 0
+        (the evaluation's windows hold none)."""
+        b = self.base
+        arr = np.nan_to_num(np.asarray(xs, dtype=np.float64))
+        if arr.ndim != 3 or arr.shape[2] != len(b.features):
+            raise ValueError(
+                f"Expected windows of shape (N, T, {len(b.features)}), but got shape {arr.shape}."
+            )
+        speed = arr[:, :, b._i_speed]
+        f_net = b.net_force_n(speed, arr[:, :, b._i_rpm], arr[:, :, b._i_torque])
+        a_raw = np.diff(speed, axis=1) / b._dt
+        w0, w1, w2 = b._wf
+        back2 = np.concatenate([f_net[:, :1], f_net[:, :-2]], axis=1)[:, : a_raw.shape[1]]
+        f_f = b._filter_block(w0 * f_net[:, 1:] + w1 * f_net[:, :-1] + w2 * back2)
+        a_f = b._filter_block(a_raw)
+        s_f = b._filter_block(np.ones((1, a_raw.shape[1])))[0]
+        model = b.model
+        g = model.g
+        measured = None
+        if self.grade_from == "accelerometer":
+            acc = arr[:, :, b._i_accel]
+            sensed = 0.5 * (acc[:, 1:] + acc[:, :-1])  # at the speed step's centre
+            measured = b._filter_block(sensed - a_raw) / g  # sin θ, through the same filter
+        n = arr.shape[0]
+        inv_m = np.full(n, 1.0 / self.initial_mass_kg)
+        sin_t = np.zeros(n)
+        p1, p2 = np.full(n, self.p0[0]), np.full(n, self.p0[1])
+        lam1, lam2 = self.forgetting
+        r = self.r
+        lo, hi = 1.0 / (2.0 * model.m_hi), 1.0 / model.m_lo  # 1/m kept within a truck's masses
+        for k in range(a_f.shape[1]):
+            a = a_f[:, k]
+            m = np.clip(1.0 / inv_m, model.m_lo, model.m_hi)
+            y = a + s_f[k] * g * model.mu_ref * (m / model.m_ref) ** model.mu_exp
+            phi1 = f_f[:, k] - model.m_rot * a
+            phi2 = -g * s_f[k]
+            if measured is None:  # stage 2: the grade, on every sample
+                p = p2 / lam2
+                gain = p * phi2 / (r + phi2 * phi2 * p)
+                sin_t = sin_t + gain * (y - phi1 * inv_m - phi2 * sin_t)
+                p2 = (1.0 - gain * phi2) * p
+            else:
+                sin_t = measured[:, k]
+            use = np.abs(a) >= b.min_accel_mps2  # stage 1: the mass, on excited samples
+            p = np.where(use, p1 / lam1, p1)
+            gain = np.where(use, p * phi1 / (r + phi1 * phi1 * p), 0.0)
+            inv_m = np.clip(inv_m + gain * (y - phi1 * inv_m - phi2 * sin_t), lo, hi)
+            p1 = (1.0 - gain * phi1) * p
+        self.window_grades = sin_t
+        return np.asarray(1.0 / inv_m)
+
+
+__all__ = [
+    "DrivelineModel",
+    "RlsConfig",
+    "RlsMassEstimator",
+    "RlsMassGradeEstimator",
+    "butterworth2",
+]

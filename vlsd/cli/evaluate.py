@@ -16,7 +16,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         help=COMMANDS["evaluate"][1],
         description="Simulate the tailored WLTC class 2 at 21 masses (curb + 0..4000 kg), cut "
         "the windows T1-T6 and report, per network, the max |error| in each window over its "
-        "mass range, for the LSTM and the RLS baseline. Writes evaluation.{md,json,png}.",
+        "mass range, for the LSTM and the RLS baselines, and the published estimate's worst "
+        "error, on each road and wind condition. Writes evaluation.{md,json,png}.",
     )
     p.add_argument("models", nargs="*", help="model files (default: the shipped N1-N4)")
     p.add_argument("-o", "--output", default="out/evaluation", help="folder for md/json/png")
@@ -24,15 +25,20 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mass-step-kg", type=float, default=200.0, help="test mass spacing")
     p.add_argument("--no-rls", action="store_true", help="skip the RLS baseline")
     p.add_argument("--workers", type=int, default=None)
+    p.add_argument(
+        "--conditions",
+        default=None,
+        help="comma-separated roads and winds: flat, hillsA (rolling hills, amplitude A %%), "
+        "gradeG (constant, e.g. grade+2), headV, tailV (m/s), gustsV (default: all of "
+        "vlsd.evaluate.CONDITIONS: flat, hills 1.5 and 3 %%, grade +-2 %%, 5 m/s head and tail)",
+    )
     p.set_defaults(func=_do_evaluate)
 
 
 def _do_evaluate(args: argparse.Namespace) -> int:
     from vlsd import models as shipped
-    from vlsd.evaluate import evaluate, markdown, test_set, write
+    from vlsd.evaluate import CONDITIONS, Condition, evaluate_conditions, markdown, write
     from vlsd.model.file import load_model
-    from vlsd.pipeline import PipelineConfig
-    from vlsd.rls import RlsMassEstimator
     from vlsd.truck import REFERENCE_TRUCK
 
     paths = {Path(m).stem: Path(m) for m in args.models} or shipped.available()
@@ -41,23 +47,18 @@ def _do_evaluate(args: argparse.Namespace) -> int:
     models = {name: load_model(str(p)) for name, p in paths.items()}
     if args.mass_step_kg <= 0:
         raise UsageError(f"--mass-step-kg: expected > 0, but got {args.mass_step_kg}")
+    try:
+        names = CONDITIONS if args.conditions is None else args.conditions.split(",")
+        conditions = [Condition(c.strip()) for c in names if c.strip()]
+    except ValueError as exc:
+        raise UsageError(f"--conditions: {exc}") from None
+    if not conditions:
+        raise UsageError(f"--conditions: expected at least one, but got {args.conditions!r}")
     curb = REFERENCE_TRUCK.curb_mass_kg
     masses = [curb + k * args.mass_step_kg for k in range(int(4000 / args.mass_step_kg) + 1)]
-    by_config: dict[str, list[str]] = {}
-    configs: dict[str, PipelineConfig] = {}
-    for name, m in models.items():
-        cfg = PipelineConfig.for_model(m.metadata)
-        key = repr(cfg.spec())
-        by_config.setdefault(key, []).append(name)
-        configs[key] = cfg
-    result: dict[str, dict[str, object]] = {"table": {}, "estimates": {}, "gate": {}}
-    for key, names in by_config.items():
-        windows = test_set(configs[key], masses, seed=args.seed, workers=args.workers)
-        part = evaluate(
-            {n: models[n] for n in names}, windows, None if args.no_rls else RlsMassEstimator()
-        )
-        for k in result:
-            result[k].update(part[k])
+    result = evaluate_conditions(
+        models, conditions, masses, seed=args.seed, rls=not args.no_rls, workers=args.workers
+    )
     paths_out = write(result, args.output)
     print(markdown(result))
     print(f"wrote {', '.join(str(p) for p in paths_out.values())}", file=sys.stderr)

@@ -36,6 +36,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     add_training_options(p)
     p.add_argument("--stride", type=int, default=1, help="use every n-th manoeuvre (quick runs)")
     p.add_argument("--accel-source", choices=("vdc2", "accs", "wheel"), default="wheel")
+    p.add_argument(
+        "--conditions",
+        choices=("flat", "random"),
+        default="flat",
+        help="flat: the paper's flat road in still air; random: every run on its own random "
+        "grade, hills and wind (vlsd.dataset.DatasetSpec.run_conditions)",
+    )
     p.add_argument("--workers", type=int, default=None, help="simulation processes")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_do_train)
@@ -105,7 +112,12 @@ def _do_train(args: argparse.Namespace) -> int:
         raise UsageError(f"--output: expected a .npz model file, but got {args.output}")
     check_writable(args.output)
     config = PipelineConfig(accel_source=args.accel_source)
-    spec = DatasetSpec(range_t=args.range_t, seed=args.seed, manoeuvre_stride=args.stride)
+    spec = DatasetSpec(
+        range_t=args.range_t,
+        seed=args.seed,
+        manoeuvre_stride=args.stride,
+        conditions=args.conditions,
+    )
     progress = None if not args.no_progress else False
     ds = build(spec, config, workers=args.workers, progress=progress)
     xt, yt, xv, yv = ds.split()
@@ -128,6 +140,7 @@ def _do_train(args: argparse.Namespace) -> int:
             "range_t": args.range_t,
             "stride": args.stride,
             "seed": args.seed,
+            "conditions": args.conditions,
             "windows_train": len(xt),
             "windows_val": len(xv),
         },  # fmt: skip
