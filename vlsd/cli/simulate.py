@@ -21,7 +21,7 @@ from vlsd.sim.truck import Truck
 from vlsd.sim.wind import parse_wind
 from vlsd.truck import REFERENCE_TRUCK
 
-SCENARIOS = ("cycle", "manoeuvre", "grid")
+SCENARIOS = ("cycle", "manoeuvre", "grid", "fleet")
 T = TypeVar("T")
 
 
@@ -80,6 +80,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         help="mass range R_i = [6.8, 6.8 + i] t; 9 masses x 440 manoeuvres",
     )
     g.add_argument("--format", default="log", help="log suffix for grid runs (log, blf, ...)")
+    g = p.add_argument_group("fleet (-o FOLDER: a day's log per truck, masses.csv)")
+    g.add_argument("--trucks", type=int, default=3, help="trucks in the fleet")
+    g.add_argument("--days", type=int, default=2, help="days of logs per truck")
     p.set_defaults(func=_do_simulate)
 
 
@@ -150,6 +153,10 @@ def _do_simulate(args: argparse.Namespace) -> int:
         raise UsageError(
             f"unknown scenario: expected one of {', '.join(SCENARIOS)}, but got {args.scenario!r}"
         )
+    if args.scenario == "fleet":
+        from vlsd.fleet.simulate import write_fleet
+
+        return write_fleet(args.output, args.trucks, args.days, args.seed)
     if args.scenario == "grid":
         return _do_grid(args)
     if args.mass_kg is None:

@@ -1,0 +1,147 @@
+"""`vlsd fleet replay`: many logs through the estimator, one table of trips (vlsd.fleet).
+
+Contract (outside checks call exactly this): `vlsd fleet replay PATH... -o OUT.parquet
+[--workers N] [--address ADDR]` writes a Parquet table (and OUT.csv beside it) with one row per
+trip and at least the columns `log` (the path as given), `trip`, `mass_kg` (null where there is
+none), `status` (ok/failed) and `reason`. Exit 0 when the batch ran, whatever single logs did;
+non-zero only when the batch itself cannot run. pyarrow and Ray are imported here, never by
+`vlsd run`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import time
+from typing import Any
+
+from vlsd.cli import COMMANDS
+from vlsd.errors import UsageError, check_writable
+from vlsd.truck import REFERENCE_TRUCK
+
+FLUSH_S = 30.0  # wall time between rewrites of the table while the batch runs
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "fleet",
+        help=COMMANDS["fleet"][1],
+        description="Batch work on a fleet's logs.",
+    )
+    fleet_sub = p.add_subparsers(dest="fleet_command", metavar="COMMAND")
+    fleet_sub.required = True
+    r = fleet_sub.add_parser(
+        "replay",
+        help="replay many logs into one table of trips (Parquet and CSV)",
+        description="Replay logs (candump, ASC, BLF, TRC, MF4, compressed too) through the "
+        "daemon's pipeline, one row per trip (a power cycle or loading stop to the next), into "
+        "a Parquet table with a CSV beside it. Logs already in the table (by content digest) are "
+        "skipped, so an interrupted batch resumes.",
+    )
+    r.add_argument("paths", nargs="+", metavar="PATH", help="a log, folder, glob or list file")
+    r.add_argument("-o", "--output", required=True, metavar="OUT.parquet", help="the table")
+    r.add_argument("--workers", type=int, default=1, help="parallel tasks (1: in this process)")
+    r.add_argument("--address", help="join the Ray cluster at ADDR (e.g. ray://head:10001)")
+    r.add_argument("--masses", metavar="CSV", help="log,trip,truck,mass_kg,max_laden_mass_kg")
+    r.add_argument(
+        "--max-laden-kg",
+        type=float,
+        default=REFERENCE_TRUCK.max_laden_mass_kg,
+        help="maximum laden mass where --masses gives none (default: the reference truck's)",
+    )
+    r.add_argument("--plots", metavar="DIR", help="a PNG per truck (mass per trip over time)")
+    r.add_argument("--model", help="model file (default: the packaged one)")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar")
+    r.set_defaults(func=_do_replay)
+
+
+def _job(model: str | None) -> Any:
+    from vlsd.cli.replay import _model_path
+    from vlsd.fleet.trips import FleetJob
+    from vlsd.model.file import read_metadata
+    from vlsd.pipeline.config import PipelineConfig
+
+    path = _model_path(model)
+    try:
+        config = PipelineConfig.for_model(read_metadata(path), reference_torque_nm=None)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    return FleetJob(path, config)
+
+
+def _require_pyarrow() -> None:
+    from vlsd.fleet.engine import INSTALL_HINT
+
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        raise UsageError(f"the fleet table needs pyarrow: {INSTALL_HINT}") from None
+
+
+def _do_replay(args: argparse.Namespace) -> int:
+    from vlsd.fleet.engine import import_ray, inputs, run_batch
+    from vlsd.fleet.report import summary
+    from vlsd.fleet.table import Masses, complete_row, csv_path, read_table, sha256_of, write_table
+    from vlsd.progress import Progress
+
+    _require_pyarrow()
+    if args.workers < 1:
+        raise UsageError(f"--workers: expected a number >= 1, but got {args.workers}")
+    if args.workers > 1 or args.address:
+        import_ray()
+    for path in (args.output, str(csv_path(args.output))):
+        check_writable(path)
+    if args.plots and importlib.util.find_spec("matplotlib") is None:
+        raise UsageError("--plots needs matplotlib: pip install 'vlsd[plot]'")
+    logs = inputs(args.paths)
+    if not logs:
+        raise UsageError(f"expected logs, but {' '.join(args.paths)} names none")
+    masses = Masses(args.masses)
+    job = _job(args.model)
+    rows = read_table(args.output)
+    done = {r["log_sha256"] for r in rows if r.get("log_sha256")}
+    digests: dict[str, str | None] = {}
+    for log in logs:
+        digest = sha256_of(log)
+        if digest is None or digest not in done:
+            digests[log] = digest
+            if digest is not None:
+                done.add(digest)
+    todo = list(digests)
+    skipped = len(logs) - len(todo)
+    order = {log: i for i, log in enumerate(todo)}
+    new: dict[str, list[dict[str, Any]]] = {}
+    start = time.perf_counter()
+    last_flush = start
+    enabled = False if args.no_progress else None
+    with Progress(len(todo), "fleet replay", enabled=enabled) as bar:
+        for log, trips in run_batch(todo, job, args.workers, args.address):
+            new[log] = [
+                complete_row(t, log, digests[log], masses, args.max_laden_kg) for t in trips
+            ]
+            bar.update(suffix=f"{sum(len(v) for v in new.values())} trips")
+            if time.perf_counter() - last_flush > FLUSH_S:
+                write_table(args.output, rows + _in_order(new, order))
+                last_flush = time.perf_counter()
+    wall_s = time.perf_counter() - start
+    rows += _in_order(new, order)
+    write_table(args.output, rows)
+    frames = sum(r.get("frames") or 0 for trips in new.values() for r in trips)
+    for line in summary(rows):
+        print(line)
+    rate = f", {frames / wall_s:,.0f} frames/s" if wall_s > 0 and frames else ""
+    print(
+        f"replayed {len(todo)} logs ({skipped} skipped: already in the table) in {wall_s:.1f} s"
+        f"{rate}; wrote {args.output} and {csv_path(args.output)}"
+    )
+    if args.plots:
+        from vlsd.fleet.report import plot_trucks
+
+        written = plot_trucks(rows, args.plots)
+        print(f"wrote {len(written)} plots to {args.plots}")
+    return 0
+
+
+def _in_order(new: dict[str, list[dict[str, Any]]], order: dict[str, int]) -> list[dict[str, Any]]:
+    """The rows of the logs done, in the order the logs were given (so runs compare equal)."""
+    return [row for log in sorted(new, key=order.__getitem__) for row in new[log]]

@@ -1,0 +1,175 @@
+"""Running the per-log task over a batch: in this process, or as Ray tasks (one per log).
+
+`inputs` turns the command line's PATHs into logs: a log, a folder (its logs, recursively), a
+glob, or a list file (a text file naming one path, folder or glob a line; `#` starts a comment).
+`run_batch` yields each log's rows as they come: serially in this process (`workers` 1 and no
+address: Ray is not even imported) or on Ray, local (`ray.init(num_cpus=workers)`, quiet, no
+dashboard) or joining the cluster at `address`. Each log is one task; a task that dies is a
+failed row, never the end of the batch.
+"""
+
+from __future__ import annotations
+
+import glob
+import gzip
+import logging
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from vlsd.errors import DataError, UsageError
+from vlsd.fleet.trips import FleetJob, failed_row, log_trips
+from vlsd.logs import SUFFIXES, log_format
+
+Task = Callable[[str, FleetJob], list[dict[str, Any]]]
+INSTALL_HINT = "pip install 'vlsd[fleet]'"
+_GLOB_CHARS = frozenset("*?[")
+_LIST_SUFFIXES = (".txt", ".list", ".lst")
+
+
+def _is_log_name(path: Path) -> bool:
+    suffixes = [s.lower() for s in path.suffixes]
+    if suffixes[-1:] == [".gz"]:
+        suffixes.pop()
+    if not suffixes or suffixes[-1] not in SUFFIXES:
+        return False
+    return not path.name.lower().endswith((".truth.csv", ".truth.csv.gz"))
+
+
+def _readable_log(path: Path) -> bool:
+    try:
+        fmt = log_format(path)
+    except DataError:
+        return False
+    if fmt != ".csv":
+        return True
+    opener: Any = gzip.open if path.suffix.lower() == ".gz" else open
+    with opener(path, "rt", encoding="utf-8", errors="replace") as f:
+        return f.readline().startswith("timestamp,arbitration_id")  # python-can's CSV
+
+
+def _folder_logs(folder: Path) -> list[str]:
+    """The logs under a folder, by suffix (CSV files only when they read as CAN logs)."""
+    found = []
+    for p in sorted(folder.rglob("*")):
+        if not p.is_file() or not _is_log_name(p) or p.name.startswith("."):
+            continue
+        if ".csv" in [s.lower() for s in p.suffixes] and not _readable_log(p):
+            continue
+        found.append(str(p))
+    return found
+
+
+def _list_entries(path: Path) -> list[str] | None:
+    """The entries of a list file, None when `path` is not one (a log, or anything else)."""
+    if path.suffix.lower() not in _LIST_SUFFIXES or _readable_log(path):
+        return None
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        return None
+    entries = [line.split("#", 1)[0].strip() for line in lines]
+    entries = [e for e in entries if e]
+    out = []
+    for entry in entries:
+        p = Path(entry)
+        if not p.is_absolute() and not p.exists() and not _GLOB_CHARS & set(entry):
+            p = path.parent / entry
+        out.append(str(p))
+    return out
+
+
+def inputs(paths: list[str], depth: int = 0) -> list[str]:
+    """The logs the PATHs name, in order, each once."""
+    found: list[str] = []
+    for given in paths:
+        p = Path(given)
+        if p.is_dir():
+            found += _folder_logs(p)
+        elif p.is_file():
+            entries = _list_entries(p) if depth == 0 else None
+            found += [given] if entries is None else inputs(entries, depth + 1)
+        elif _GLOB_CHARS & set(given):
+            for match in sorted(glob.glob(given, recursive=True)):
+                m = Path(match)
+                if m.is_file() and _is_log_name(m):
+                    found.append(match)
+        else:
+            found.append(given)  # no such file: its row says so
+    return list(dict.fromkeys(found))
+
+
+def _guarded(task: Task, path: str, job: FleetJob) -> list[dict[str, Any]]:
+    """The task's rows, or one failed row whatever it raised."""
+    try:
+        return task(path, job)
+    except Exception as exc:
+        return [failed_row(path, str(exc).splitlines()[0] if str(exc) else type(exc).__name__)]
+
+
+def run_batch(
+    paths: list[str],
+    job: FleetJob,
+    workers: int = 1,
+    address: str | None = None,
+    task: Task = log_trips,
+) -> Iterator[tuple[str, list[dict[str, Any]]]]:
+    """(log, its rows) for every log, in the order they finish."""
+    if workers < 1:
+        raise UsageError(f"--workers: expected a number of workers >= 1, but got {workers}")
+    if workers == 1 and address is None:
+        for path in paths:
+            yield path, _guarded(task, path, job)
+        return
+    yield from _on_ray(paths, job, workers, address, task)
+
+
+def import_ray() -> Any:
+    try:
+        import ray
+    except ImportError:
+        raise UsageError(f"the fleet commands need Ray: {INSTALL_HINT}") from None
+    return ray
+
+
+def start_ray(workers: int, address: str | None) -> bool:
+    """Start (or join) Ray unless this process has already; True when started here."""
+    ray = import_ray()
+    if ray.is_initialized():
+        return False
+    quiet: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False}
+    try:
+        if address is not None:
+            ray.init(address=address, **quiet)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, **quiet)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = f"the Ray cluster at {address}" if address else "a local Ray"
+        raise DataError(f"cannot start {where}: {str(exc).splitlines()[0]}") from None
+    return True
+
+
+def _on_ray(
+    paths: list[str], job: FleetJob, workers: int, address: str | None, task: Task
+) -> Iterator[tuple[str, list[dict[str, Any]]]]:
+    ray = import_ray()
+    started = start_ray(workers, address)
+    try:
+        remote = ray.remote(num_cpus=1, max_retries=0)(_guarded)
+        job_ref = ray.put(job)
+        pending = {remote.remote(task, path, job_ref): path for path in paths}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                path = pending.pop(ref)
+                try:
+                    rows = ray.get(ref)
+                except Exception as exc:  # the worker died: RayTaskError, WorkerCrashedError
+                    rows = [failed_row(path, f"task failed: {str(exc).splitlines()[0]}")]
+                yield path, rows
+    finally:
+        if started:
+            ray.shutdown()
+
+
+__all__ = ["INSTALL_HINT", "Task", "import_ray", "inputs", "run_batch", "start_ray"]
