@@ -36,7 +36,14 @@ j1939:
   request_interval_s: 0.1
 
 truck:
+  # The truck profile (docs/trucks.md): a shipped one, class2-rigid (VECTO class-2 rigid truck)
+  # or class5-tractor (VECTO class-5 tractor with semitrailer), or the absolute path of a
+  # profile file. The model must be made for it (or for its class of trucks). It gives the
+  # defaults of top_gear and curb_mass_kg below; on a tractor-semitrailer CVW carries the
+  # combination's mass in SPN 1760 and "not available" in SPN 1585 (powered vehicle weight).
+  profile: class2-rigid
   # Highest gear (SPN 523); estimates use top-gear driving only. Must match the model's.
+  # Default: the profile's.
   top_gear: 6
   # Longitudinal acceleration from VDC2 (ESC), ACCS (0.01 m/s2), or derived from wheel speed
   # (for trucks without either). Must match the model's.
@@ -44,7 +51,7 @@ truck:
   # Engine reference torque (SPN 544) in N*m until EC1 arrives; EC1's value wins, with a
   # warning if the two differ by more than 2 %. null: wait for EC1.
   reference_torque_nm: null
-  # A state file mass below this is ignored.
+  # A state file mass below this is ignored. Default: the profile's curb mass.
   curb_mass_kg: 6800.0
   # Pin a group to one sender when several send it (e.g. CCVS1 from engine and cab):
   # group name -> source address. Groups: EEC1, EEC2, CCVS1, ETC1, ETC2, VDC2, ACCS.

@@ -62,6 +62,7 @@ class J1939Config:
 
 @dataclass(frozen=True)
 class TruckConfig:
+    profile: str = "class2-rigid"  # a shipped truck profile or a profile file (vlsd.truck.profile)
     top_gear: int = 6
     accel_source: str = DEFAULT_ACCEL_SOURCE
     reference_torque_nm: float | None = None  # fallback until EC1 arrives
@@ -288,8 +289,9 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
     j.done()
 
     t = top.section("truck")
-    d_t = TruckConfig()
+    d_t = _profile_defaults(str(t.string("profile", TruckConfig().profile)))
     truck = TruckConfig(
+        profile=d_t.profile,
         top_gear=t.integer("top_gear", d_t.top_gear, 1, 125),
         accel_source=str(t.string("accel_source", d_t.accel_source, ACCEL_SOURCES)),
         reference_torque_nm=t.number(
@@ -319,6 +321,19 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
         aggregation=aggregation,
         log_level=log_level,
     )
+
+
+def _profile_defaults(spec: str) -> TruckConfig:
+    """The truck settings a truck profile implies (its top gear and curb mass); the keys of the
+    `truck` section, where given, override them."""
+    from vlsd.truck.profile import load_profile  # it reads YAML with this module's checks
+
+    try:
+        params = load_profile(spec).params
+    except ConfigError as exc:
+        text = str(exc).removeprefix("truck profile: ")
+        raise ConfigError(f"config: truck.profile: {text}") from None
+    return TruckConfig(profile=spec, top_gear=params.top_gear, curb_mass_kg=params.curb_mass_kg)
 
 
 def _aggregation(sec: _Section) -> AggregateConfig | None:
@@ -387,8 +402,13 @@ def config_keys() -> list[str]:
 
 
 def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
-    """Read and check the configuration file (at most MAX_CONFIG_BYTES are read, so a path to
-    /dev/zero or a huge file is refused at once)."""
+    """Read and check the configuration file."""
+    return parse_config(read_yaml(path))
+
+
+def read_yaml(path: str | os.PathLike[str]) -> object:
+    """The YAML document of a configuration file (the daemon's, a truck profile), each key once;
+    at most MAX_CONFIG_BYTES are read, so a path to /dev/zero or a huge file is refused at once."""
     try:
         with open(path, "rb") as f:
             raw = f.read(MAX_CONFIG_BYTES + 1)
@@ -413,7 +433,7 @@ def load_config(path: str | os.PathLike[str]) -> DaemonConfig:
         raise ConfigError(f"config: {path}: not valid YAML{where}: {exc.problem}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"config: {path}: not valid YAML: {exc}") from None
-    return parse_config(data)
+    return data
 
 
 def check_state_file(path: str | None) -> None:
@@ -443,4 +463,5 @@ __all__ = [
     "load_config",
     "packaged_model_path",
     "parse_config",
+    "read_yaml",
 ]

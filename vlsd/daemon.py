@@ -49,6 +49,7 @@ from vlsd.publish import (
 from vlsd.session import Session, SessionStats, metadata_mismatch
 from vlsd.statefile import held_mass_kg, load_state, save_state, state_from_published
 from vlsd.systemd import Notifier
+from vlsd.truck.profile import check_model_profile, load_profile
 
 log = logging.getLogger(__name__)
 
@@ -131,6 +132,8 @@ class Daemon:
         out: TextIO | None = None,
     ) -> None:
         self.config = config
+        self.truck = load_profile(config.truck.profile)
+        self._semitrailer = self.truck.combination == "tractor-semitrailer"  # CVW's SPN 1585
         self.bus = bus
         self._own_bus = bus is None
         self.notifier = notifier or Notifier()
@@ -183,6 +186,7 @@ class Daemon:
         model = load_model(str(path))
         pipeline_config = cfg.pipeline_config()
         _check_truck_settings(cfg, model.metadata.get("gate"), path.name)
+        check_model_profile(model.metadata, self.truck, f"model {path}")
         session = Session(model, pipeline_config, cfg.aggregate_config(), held)
         log.info(
             "model %s: %d parameters, %s Hz, %d-sample windows",
@@ -212,7 +216,10 @@ class Daemon:
             )
         )
         node.add_group(
-            PGN_CVW, cvw_payload(published.mass_kg), PRIORITY_CVW, self.config.broadcast_period_s
+            PGN_CVW,
+            cvw_payload(published.mass_kg, semitrailer=self._semitrailer),
+            PRIORITY_CVW,
+            self.config.broadcast_period_s,
         )
         node.add_group(
             PGN_VLSD_STATUS,
@@ -305,7 +312,7 @@ class Daemon:
     def _publish(self, p: Published, node: Node) -> None:
         before = self.published
         self.published = p
-        node.set_data(PGN_CVW, cvw_payload(p.mass_kg))
+        node.set_data(PGN_CVW, cvw_payload(p.mass_kg, semitrailer=self._semitrailer))
         node.set_data(PGN_VLSD_STATUS, self._status_data(p))
         if self.out is not None:
             print(format_published(p), file=self.out, flush=True)

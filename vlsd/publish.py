@@ -81,12 +81,21 @@ def rejection_between(before: SessionStats | None, now: SessionStats) -> int:
     return main_rejection(combined_rejections(gate, windows, now.hop_len), accepted)
 
 
-def cvw_payload(mass_kg: float | None, codec: Codec | None = None) -> bytes:
-    """CVW with SPN 1585 (powered vehicle weight) and SPN 1760 (gross combination vehicle
-    weight) both set to the estimate; None sends "not available" (0xFFFF) in both."""
+def cvw_payload(
+    mass_kg: float | None, codec: Codec | None = None, *, semitrailer: bool = False
+) -> bytes:
+    """CVW: SPN 1760 (gross combination vehicle weight) carries the estimate, the mass of all
+    that the engine accelerates; None sends "not available" (0xFFFF).
+
+    SPN 1585 (powered vehicle weight) carries the same on a rigid truck, where the powered
+    vehicle is the whole combination. On a tractor-semitrailer (`semitrailer=True`) the
+    powered vehicle's weight is the tractor's curb mass plus the semitrailer's load on the
+    fifth wheel, which the driveline cannot tell from the load on the trailer's own axles:
+    SPN 1585 is sent as "not available" rather than as a guess."""
     codec = codec or Codec.default()
+    powered = None if semitrailer else mass_kg
     return codec.encode(
-        "CVW", {"powered_vehicle_weight_kg": mass_kg, "gross_combination_weight_kg": mass_kg}
+        "CVW", {"powered_vehicle_weight_kg": powered, "gross_combination_weight_kg": mass_kg}
     )
 
 

@@ -24,6 +24,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def add_truck_option(parser: argparse.ArgumentParser) -> None:
+    """`--truck PROFILE`: a shipped truck profile's name or a profile file (docs/trucks.md)."""
+    parser.add_argument(
+        "--truck",
+        metavar="PROFILE",
+        default="class2-rigid",
+        help="truck profile: class2-rigid (default), class5-tractor, or a profile file",
+    )
+
+
 def chosen_command(argv: list[str]) -> str:
     """The subcommand named in `argv` ("" when none): the first argument not an option."""
     return next((a for a in argv if not a.startswith("-")), "")

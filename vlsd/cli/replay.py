@@ -24,13 +24,14 @@ import can
 
 from vlsd import models
 from vlsd.aggregate import Published
-from vlsd.cli import COMMANDS
+from vlsd.cli import COMMANDS, add_truck_option
 from vlsd.errors import DataError, UsageError, check_writable
 from vlsd.logs import log_format
 from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import ACCEL_SOURCES, PipelineConfig
 from vlsd.replay import Replay, read_truth, replay_log, window_record
 from vlsd.session import Session, WindowEstimate
+from vlsd.truck.profile import check_model_profile, load_profile
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -43,6 +44,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("file", help="the log (format by suffix; .log/.txt by content)")
     p.add_argument("--model", help=f"model file (default: the packaged {models.DEFAULT})")
+    add_truck_option(p)
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.add_argument("--plot", metavar="FILE.png", help="plot the estimate (and the truth, if any)")
     p.add_argument(
@@ -103,8 +105,10 @@ def _do_replay(args: argparse.Namespace) -> int:
         overrides: dict[str, Any] = {"reference_torque_nm": args.reference_torque_nm}
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source
+        metadata = read_metadata(model_path)
+        check_model_profile(metadata, load_profile(args.truck), f"model {model_path}")
         try:
-            config = PipelineConfig.for_model(read_metadata(model_path), **overrides)
+            config = PipelineConfig.for_model(metadata, **overrides)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         session = Session.from_path(model_path, config)

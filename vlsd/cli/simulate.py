@@ -10,6 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
+from vlsd.cli import add_truck_option
 from vlsd.errors import UsageError, check_writable
 from vlsd.progress import Progress
 from vlsd.sim.drivers import Manoeuvre, training_grid
@@ -19,7 +20,7 @@ from vlsd.sim.road import parse_road
 from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, Run, RunSpec
 from vlsd.sim.truck import Truck
 from vlsd.sim.wind import parse_wind
-from vlsd.truck import REFERENCE_TRUCK
+from vlsd.truck.profile import TruckProfile, load_profile
 
 SCENARIOS = ("cycle", "manoeuvre", "grid", "fleet")
 T = TypeVar("T")
@@ -36,18 +37,25 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "simulate",
         help="simulate a truck and write its J1939 traffic",
-        description="Simulate the reference truck and write its J1939 traffic to a log "
+        description="Simulate a truck (--truck; default the class-2 reference truck) and write "
+        "its J1939 traffic to a log "
         "(format by suffix; candump -L for .log) with FILE.truth.csv beside it, "
         "or send it onto a bus in real time.",
     )
     p.add_argument("scenario", help=f"one of: {', '.join(SCENARIOS)}")
-    p.add_argument("--mass-kg", type=float, help="vehicle mass (curb 6800 kg + load)")
+    p.add_argument("--mass-kg", type=float, help="vehicle mass (the profile's curb mass + load)")
+    add_truck_option(p)
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     p.add_argument("-o", "--output", help="log file (cycle, manoeuvre) or folder (grid)")
     add_bus_options(p)
     p.add_argument("--rate", type=float, default=1.0, help="bus playback speed (1 = real time)")
     p.add_argument("--background", action="store_true", help="add unrelated traffic")
-    p.add_argument("--gearbox", choices=("manual", "automated"), default="manual")
+    p.add_argument(
+        "--gearbox",
+        choices=("manual", "automated"),
+        default=None,
+        help="clutch switch in CCVS1 (manual) or none (automated); default: the profile's",
+    )
     p.add_argument("--no-vdc2", action="store_true", help="a truck without ESC (no VDC2)")
     p.add_argument("--no-accs", action="store_true", help="no ACCS group")
     p.add_argument("--grade-pct", type=float, default=0.0, help="constant road grade in %%")
@@ -77,7 +85,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         type=int,
         choices=(1, 2, 3, 4),
         default=4,
-        help="mass range R_i = [6.8, 6.8 + i] t; 9 masses x 440 manoeuvres",
+        help="mass range R_i = [curb, curb + i] t; 9 masses x 440 manoeuvres",
     )
     g.add_argument("--format", default="log", help="log suffix for grid runs (log, blf, ...)")
     g = p.add_argument_group("fleet (-o FOLDER: a day's log per truck, masses.csv)")
@@ -119,21 +127,22 @@ def _parsed(flag: str, parse: Callable[[str, int], T], spec: str, seed: int) -> 
         raise UsageError(f"{flag}: {exc}") from None
 
 
-def _spec(args: argparse.Namespace, mass_kg: float, seed: int) -> RunSpec:
+def _spec(args: argparse.Namespace, truck: TruckProfile, mass_kg: float, seed: int) -> RunSpec:
     grade, wind_mps, wind = _road_and_wind(args, seed)
     try:
         sensors = SensorConfig(
-            gearbox=args.gearbox,
+            gearbox=args.gearbox or truck.gearbox,
             vdc2=not args.no_vdc2,
             accs=not args.no_accs,
             ec1_length=args.ec1_length,
         )
-        Truck(REFERENCE_TRUCK, mass_kg, wind_mps=wind_mps)  # validates mass and wind
+        Truck(truck.params, mass_kg, wind_mps=wind_mps)  # validates mass and wind
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     return RunSpec(
         mass_kg=mass_kg,
         seed=seed,
+        params=truck.params,
         sensors=sensors,
         background=args.background,
         grade=grade,
@@ -142,10 +151,9 @@ def _spec(args: argparse.Namespace, mass_kg: float, seed: int) -> RunSpec:
     )
 
 
-def grid_masses(range_t: int) -> list[float]:
-    """The paper's 9 masses evenly spaced over R_i = [6.8, 6.8 + i] t."""
-    curb = REFERENCE_TRUCK.curb_mass_kg
-    return [curb + j * range_t * 1000.0 / 8 for j in range(9)]
+def grid_masses(range_t: int, curb_mass_kg: float) -> list[float]:
+    """The paper's 9 masses evenly spaced over R_i = [curb, curb + i] t (6.8 t in the paper)."""
+    return [curb_mass_kg + j * range_t * 1000.0 / 8 for j in range(9)]
 
 
 def _do_simulate(args: argparse.Namespace) -> int:
@@ -157,11 +165,12 @@ def _do_simulate(args: argparse.Namespace) -> int:
         from vlsd.fleet.simulate import write_fleet
 
         return write_fleet(args.output, args.trucks, args.days, args.seed)
+    truck = load_profile(args.truck)
     if args.scenario == "grid":
-        return _do_grid(args)
+        return _do_grid(args, truck)
     if args.mass_kg is None:
         raise UsageError("--mass-kg is required: expected the vehicle mass in kg, e.g. 9000")
-    spec = _spec(args, args.mass_kg, args.seed)
+    spec = _spec(args, truck, args.mass_kg, args.seed)
     run: Run
     if args.scenario == "cycle":
         run = CycleRun(spec)
@@ -189,20 +198,20 @@ def _do_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _do_grid(args: argparse.Namespace) -> int:
+def _do_grid(args: argparse.Namespace, truck: TruckProfile) -> int:
     if not args.output:
         raise UsageError("grid: expected -o FOLDER for the runs")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     check_writable(str(out / "index.csv"))
     manoeuvres = training_grid()
-    masses = grid_masses(args.range_t)
+    masses = grid_masses(args.range_t, truck.params.curb_mass_kg)
     rows = []
     with Progress(len(masses) * len(manoeuvres), f"R{args.range_t} grid") as bar:
         for i, mass in enumerate(masses):
             for j, m in enumerate(manoeuvres):
                 seed = args.seed * 1_000_003 + i * 1000 + j
-                run = ManoeuvreRun(_spec(args, mass, seed), m)
+                run = ManoeuvreRun(_spec(args, truck, mass, seed), m)
                 name = f"m{i}_{j:03d}.{args.format}"
                 write_log(out / name, run.frames(), run.truth, TRUTH_COLUMNS)
                 rows.append(

@@ -5,7 +5,8 @@ Nothing here simulates or estimates: the simulator (`vlsd.sim.truck`), the RLS b
 efficiencies, coefficients, shares, counts) carry no unit suffix; every other field ends in its
 unit. The reference truck is VECTO's generic "Class 2 rigid truck 4x2" (European Commission /
 TU Graz, EUPL-1.1) at the seed paper's 6.8 t curb mass; docs/simulator.md gives every
-parameter's source.
+parameter's source. A truck profile file (`vlsd.truck.profile`, docs/trucks.md) gives a
+`TruckParams` for any truck; the shipped `class2-rigid` profile is exactly `REFERENCE_TRUCK`.
 """
 
 from __future__ import annotations
@@ -74,6 +75,12 @@ class TruckParams:
     tyres_rear: int = 4
     front_axle_share: float = 0.4  # share of the weight on the front axle
     rrc_exponent: float = 0.9  # VECTO's beta
+    # A semitrailer's axles (none on a rigid truck): their share of the combination's weight,
+    # their tyres and ISO coefficient; the rear (drive) axle carries what the others do not.
+    trailer_axle_share: float = 0.0
+    tyres_trailer: int = 0
+    tyre_rrc_trailer: float = 0.0
+    tyre_iso_load_trailer_n: float = 0.0
     # -- body and environment
     cda_m2: float = 4.83
     air_density_kgpm3: float = 1.188
@@ -106,22 +113,39 @@ class TruckParams:
                 "Expected an axle loss table of 3 points, "
                 f"but got {len(self.axle_loss_input_nm)} and {len(self.axle_loss_nm)}."
             )
+        if not 0.0 < self.front_axle_share + self.trailer_axle_share < 1.0:
+            raise ValueError(
+                "Expected front and trailer axle shares leaving some weight on the rear axle, "
+                f"but got {self.front_axle_share:g} and {self.trailer_axle_share:g}."
+            )
+        if self.tyres_trailer and (
+            self.trailer_axle_share <= 0 or self.tyre_iso_load_trailer_n <= 0
+        ):
+            raise ValueError(
+                "Expected a trailer axle share and tyre ISO load above 0 with trailer tyres, "
+                f"but got {self.trailer_axle_share:g} and {self.tyre_iso_load_trailer_n:g} N."
+            )
 
     # -- derived quantities (not for the hot loop)
     def rolling_resistance_coefficient(self, mass_kg: float) -> float:
         """The truck's combined rolling-resistance coefficient at `mass_kg` (VECTO's formula).
 
         Each axle's ISO coefficient is scaled by (tyre load / ISO load) ** (beta - 1) and the
-        axles are weighted by their share of the weight.
+        axles are weighted by their share of the weight (a semitrailer's axles too, if any).
         """
         weight_n = mass_kg * self.gravity_mps2
         beta = self.rrc_exponent
         s_f = self.front_axle_share
         front = s_f * self.tyre_rrc_front
         front *= (s_f * weight_n / (self.tyres_front * self.tyre_iso_load_n)) ** (beta - 1.0)
-        rear = (1.0 - s_f) * self.tyre_rrc_rear
-        rear *= ((1.0 - s_f) * weight_n / (self.tyres_rear * self.tyre_iso_load_n)) ** (beta - 1.0)
-        return front + rear
+        s_r = 1.0 - s_f - self.trailer_axle_share
+        rear = s_r * self.tyre_rrc_rear
+        rear *= (s_r * weight_n / (self.tyres_rear * self.tyre_iso_load_n)) ** (beta - 1.0)
+        if not self.tyres_trailer:
+            return front + rear
+        s_t = self.trailer_axle_share
+        load_t = s_t * weight_n / (self.tyres_trailer * self.tyre_iso_load_trailer_n)
+        return front + rear + s_t * self.tyre_rrc_trailer * load_t ** (beta - 1.0)
 
     def total_ratio(self, gear: int) -> float:
         """Engine revolutions per wheel revolution in `gear` (1-based)."""
