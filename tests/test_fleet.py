@@ -1,0 +1,163 @@
+"""`vlsd fleet replay` on a simulated fleet and the real captures: one row per trip, the same
+final mass as `vlsd replay --json`, failures as rows, resuming by digest, Ray equal to serial."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from support import REAL_LOGS_DIR
+from test_layout import imported_by_run, offenders
+
+from vlsd.cli import main
+from vlsd.fleet.simulate import MAX_LADEN_KG, simulate_fleet, truck_label
+from vlsd.fleet.trips import PGN_VI
+from vlsd.j1939.tp import bam_frames
+from vlsd.sim.output import write_log
+
+pq = pytest.importorskip("pyarrow.parquet")
+
+REAL = ("css-j1939-stationary-186s.log", "css-j1939-stationary-186s.MF4")
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two trucks, one day each (truck 0 overloaded on its first trip), and the real captures."""
+    folder = tmp_path_factory.mktemp("fleet")
+    simulate_fleet(folder, trucks=2, days=1, seed=3)
+    for name in REAL:
+        shutil.copy(REAL_LOGS_DIR / name, folder / name)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def ray_session() -> Iterator[None]:
+    """One local Ray for the module (its start-up is the slow part)."""
+    ray = pytest.importorskip("ray")
+    from vlsd.fleet.engine import start_ray
+
+    started = start_ray(2, None)
+    yield
+    if started:
+        ray.shutdown()
+
+
+def fleet_replay(*args: str) -> int:
+    return main(["fleet", "replay", *args, "--no-progress"])
+
+
+def table(path: Path) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = pq.read_table(path).to_pylist()
+    return rows
+
+
+def replay_final_mass(log: Path, capsys: pytest.CaptureFixture[str]) -> float | None:
+    capsys.readouterr()
+    assert main(["replay", str(log), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert summary["summary"] is True
+    return summary["mass_kg"]  # type: ignore[no-any-return]
+
+
+@pytest.fixture(scope="module")
+def serial_table(fleet: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("out") / "trips.parquet"
+    assert fleet_replay(str(fleet), "-o", str(out), "--masses", str(fleet / "masses.csv")) == 0
+    return out
+
+
+def test_trips_of_a_simulated_day(serial_table: Path) -> None:
+    rows = [r for r in table(serial_table) if r["log"].endswith("-day01.log")]
+    assert [r["trip"] for r in rows] == [1, 2, 3, 1, 2, 3]
+    # A loading stop after the first trip, the engine-off break after the second.
+    assert [r["ended_by"] for r in rows[:3]] == ["loading stop", "power cycle", "end of log"]
+    assert {r["truck"] for r in rows} == {truck_label(0), truck_label(1)}
+    assert all(r["truck_source"] == "name" for r in rows)
+    for r in rows:
+        assert r["status"] == "ok" and r["first_estimate_s"] is not None, r
+        assert abs(r["error_pct"]) < 3.0, r
+        assert 1.0 < r["distance_km"] < 5.0
+        assert r["windows_used"] > 0 and r["start_time"] < r["end_time"]
+    # Truck 0 carries more than its maximum laden mass on its first trip, and only then.
+    over = [(r["truck"], r["trip"]) for r in rows if r["overloaded"]]
+    assert over == [(truck_label(0), 1)]
+    assert rows[0]["mass_kg"] > MAX_LADEN_KG
+
+
+def test_last_trip_mass_equals_replay(
+    fleet: Path, serial_table: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rows = table(serial_table)
+    logs = sorted({r["log"] for r in rows})
+    assert {Path(log).name for log in logs} >= {*REAL, "truck000-day01.log", "truck001-day01.log"}
+    for log in logs:
+        last = [r for r in rows if r["log"] == log][-1]
+        assert last["status"] == "ok"
+        assert last["mass_kg"] == replay_final_mass(Path(log), capsys), log
+    real = [r for r in rows if Path(r["log"]).name in REAL]
+    assert all(r["mass_kg"] is None and r["reason"].startswith("no estimate") for r in real)
+    assert Path(serial_table).with_suffix(".csv").read_text().startswith("log,log_sha256,")
+
+
+def test_bad_logs_are_failed_rows_and_the_batch_resumes(fleet: Path, tmp_path: Path) -> None:
+    out = tmp_path / "t.parquet"
+    garbage = tmp_path / "garbage.log"
+    garbage.write_text("this is no CAN log\n" * 5)
+    missing = tmp_path / "missing.log"
+    good = fleet / REAL[0]
+    assert fleet_replay(str(garbage), str(missing), str(good), "-o", str(out)) == 0
+    rows = {Path(r["log"]).name: r for r in table(out)}
+    assert rows["garbage.log"]["status"] == "failed"
+    assert "expected a CAN log" in rows["garbage.log"]["reason"]
+    assert rows["missing.log"]["status"] == "failed" and rows["missing.log"]["trip"] is None
+    assert rows[REAL[0]]["status"] == "ok"
+    # Again, with one more log under another name: only that one is replayed.
+    renamed = tmp_path / "again.log"
+    shutil.copy(good, renamed)  # same content: skipped by digest
+    extra = fleet / "truck001-day01.log"
+    assert fleet_replay(str(garbage), str(renamed), str(extra), "-o", str(out)) == 0
+    after = table(out)
+    assert [Path(r["log"]).name for r in after].count("truck001-day01.log") == 3
+    assert "again.log" not in {Path(r["log"]).name for r in after}
+    assert len(after) == len(rows) + 3
+
+
+def test_ray_run_equals_serial_run(
+    ray_session: None, fleet: Path, serial_table: Path, tmp_path: Path
+) -> None:
+    listing = tmp_path / "logs.txt"
+    listing.write_text("\n".join(sorted({r["log"] for r in table(serial_table)})) + "\n")
+    out = tmp_path / "ray.parquet"
+    masses = str(fleet / "masses.csv")
+    assert fleet_replay(str(listing), "-o", str(out), "--workers", "2", "--masses", masses) == 0
+    key = lambda r: (r["log"], r["trip"] or 0)  # noqa: E731
+    assert sorted(table(out), key=key) == sorted(table(serial_table), key=key)
+
+
+def test_truck_named_by_vin_when_no_address_claim(tmp_path: Path) -> None:
+    vin = "WDB9634031L738215"
+    frames = bam_frames(PGN_VI, (vin + "*").encode(), 0x00, 6, 1000.0)
+    frames += [(1000.5 + 0.1 * k, 0x18FEF100, bytes(8)) for k in range(5)]  # CCVS1
+    log = tmp_path / "unnamed.log"
+    write_log(log, frames)
+    out = tmp_path / "t.parquet"
+    assert fleet_replay(str(log), "-o", str(out)) == 0
+    (row,) = table(out)
+    assert (row["truck"], row["truck_source"]) == (vin, "vin")
+    assert row["mass_kg"] is None and row["reason"].startswith("no estimate")
+
+
+def test_the_batch_itself_failing_is_an_error(tmp_path: Path) -> None:
+    assert fleet_replay(str(tmp_path / "*.log"), "-o", str(tmp_path / "t.parquet")) != 0
+    log = tmp_path / "a.log"
+    log.write_text("(1.0) can0 18FEF100#0000000000000000\n")
+    assert fleet_replay(str(log), "-o", str(tmp_path / "no" / "t.parquet")) != 0
+
+
+def test_vlsd_run_imports_neither_ray_nor_pyarrow(tmp_path: Path) -> None:
+    modules = imported_by_run(tmp_path)
+    assert offenders(modules, ("ray", "pyarrow", "vlsd.fleet", "vlsd.cli.fleet")) == []
