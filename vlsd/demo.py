@@ -21,11 +21,13 @@ from vlsd.aggregate import Published
 from vlsd.bus import paced
 from vlsd.config import BusConfig, DaemonConfig, TruckConfig
 from vlsd.daemon import Daemon
-from vlsd.errors import UsageError
+from vlsd.errors import DataError, UsageError
 from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import DEFAULT_ACCEL_SOURCE
+from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import CycleRun, RunSpec
+from vlsd.truck.profile import DEFAULT_PROFILE, check_model_profile, load_profile
 
 READY_TIMEOUT_S = 30.0
 BEAT_S = 100.0  # a line every this much driving, besides one per change
@@ -40,25 +42,46 @@ class Demo:
         seed: int | None = None,
         rate: float = 25.0,
         model: str | None = None,
+        truck: str = DEFAULT_PROFILE,
     ) -> None:
         if rate <= 0:
             raise UsageError(f"--rate: expected a positive speed factor, but got {rate}")
+        profile = load_profile(truck)
+        if model is None and profile.name != DEFAULT_PROFILE:
+            raise DataError(
+                f"demo: expected --model FILE made for truck profile {profile.name} "
+                f"(vlsd train --truck {truck}), but vlsd ships models for {DEFAULT_PROFILE} only"
+            )
+        model_path = model or str(DaemonConfig().model_path())
+        metadata = read_metadata(model_path)
+        check_model_profile(metadata, profile, f"model {model_path}")
         self.seed = seed if seed is not None else random.SystemRandom().randrange(10_000)
-        self.mass_kg = (
-            mass_kg if mass_kg is not None else random.Random(self.seed).uniform(6800, 10800)
-        )
+        # A random load within what the model was trained on (N4: 6,800-10,800 kg).
+        p = profile.params
+        lo, hi = metadata.get("mass_range_kg", (p.curb_mass_kg, p.max_laden_mass_kg))
+        self.mass_kg = mass_kg if mass_kg is not None else random.Random(self.seed).uniform(lo, hi)
         self.rate = rate
         self.channel = f"vlsd-demo-{self.seed}"
-        model_path = model or str(DaemonConfig().model_path())
-        gate = read_metadata(model_path).get("gate", {})
+        gate = metadata.get("gate", {})
         self.config = DaemonConfig(
             bus=BusConfig(interface="virtual", channel=self.channel),
-            truck=TruckConfig(accel_source=gate.get("accel_source", DEFAULT_ACCEL_SOURCE)),
+            truck=TruckConfig(
+                profile=truck,
+                top_gear=p.top_gear,
+                curb_mass_kg=p.curb_mass_kg,
+                accel_source=gate.get("accel_source", DEFAULT_ACCEL_SOURCE),
+            ),
             model=model_path,
             state_file=str(Path(tempfile.mkdtemp(prefix="vlsd-demo-")) / "state.json"),
         )
+        spec = RunSpec(
+            mass_kg=self.mass_kg,
+            seed=self.seed,
+            params=p,
+            sensors=SensorConfig(gearbox=profile.gearbox),
+        )
         try:
-            self.run = CycleRun(RunSpec(mass_kg=self.mass_kg, seed=self.seed))
+            self.run = CycleRun(spec)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         self.truck_t_s = 0.0  # driving time of the latest frame sent

@@ -8,9 +8,13 @@ import importlib
 import logging
 import os
 import sys
+from typing import TYPE_CHECKING
 
 from vlsd import __version__
-from vlsd.errors import VlsdError
+from vlsd.errors import UsageError, VlsdError
+
+if TYPE_CHECKING:
+    from vlsd.truck.profile import TruckProfile
 
 # name -> (module under vlsd.cli, the line `vlsd --help` shows for it)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -32,6 +36,21 @@ def add_truck_option(parser: argparse.ArgumentParser) -> None:
         default="class2-rigid",
         help="truck profile: class2-rigid (default), class5-tractor, or a profile file",
     )
+
+
+def reference_truck_only(spec: str, command: str) -> TruckProfile:
+    """The profile of `--truck`, refused unless it is the reference truck: what `command`
+    simulates (the training grid, the test cycle) takes no other truck yet."""
+    from vlsd.truck import REFERENCE_TRUCK
+    from vlsd.truck.profile import DEFAULT_PROFILE, load_profile
+
+    profile = load_profile(spec)
+    if profile.params != REFERENCE_TRUCK:
+        raise UsageError(
+            f"{command} --truck: expected {DEFAULT_PROFILE} (the {command} simulation takes the "
+            f"reference truck only so far), but got {profile.name}"
+        )
+    return profile
 
 
 def chosen_command(argv: list[str]) -> str:

@@ -10,7 +10,7 @@ import argparse
 import sys
 from typing import TYPE_CHECKING
 
-from vlsd.cli import COMMANDS
+from vlsd.cli import COMMANDS, add_truck_option
 
 if TYPE_CHECKING:
     from vlsd.aggregate import Published
@@ -26,13 +26,14 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="seed for the load and the simulation")
     p.add_argument("--rate", type=float, default=25.0, help="speed factor against real time")
     p.add_argument("--model", help="model file (default: the shipped N4)")
+    add_truck_option(p)
     p.set_defaults(func=_do_demo)
 
 
 def _do_demo(args: argparse.Namespace) -> int:
     from vlsd.demo import Demo
 
-    demo = Demo(args.mass_kg, args.seed, args.rate, args.model)
+    demo = Demo(args.mass_kg, args.seed, args.rate, args.model, args.truck)
     mass = demo.mass_kg
     print(
         f"truck: {mass:.0f} kg (seed {demo.seed}) drives the tailored WLTC "

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from vlsd.cli import COMMANDS
+from vlsd.cli import COMMANDS, add_truck_option, reference_truck_only
 from vlsd.errors import UsageError
 
 
@@ -25,6 +25,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mass-step-kg", type=float, default=200.0, help="test mass spacing")
     p.add_argument("--no-rls", action="store_true", help="skip the RLS baseline")
     p.add_argument("--workers", type=int, default=None)
+    add_truck_option(p)
     p.add_argument(
         "--conditions",
         default=None,
@@ -40,11 +41,15 @@ def _do_evaluate(args: argparse.Namespace) -> int:
     from vlsd.evaluate import CONDITIONS, Condition, evaluate_conditions, markdown, write
     from vlsd.model.file import load_model
     from vlsd.truck import REFERENCE_TRUCK
+    from vlsd.truck.profile import check_model_profile
 
+    truck = reference_truck_only(args.truck, "evaluate")
     paths = {Path(m).stem: Path(m) for m in args.models} or shipped.available()
     if not paths:
         raise UsageError("no models: expected model files, or the shipped vlsd/models/N*.npz")
     models = {name: load_model(str(p)) for name, p in paths.items()}
+    for name, m in models.items():
+        check_model_profile(m.metadata, truck, f"model {paths[name]}")
     if args.mass_step_kg <= 0:
         raise UsageError(f"--mass-step-kg: expected > 0, but got {args.mass_step_kg}")
     try:

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from vlsd.cli import add_truck_option, reference_truck_only
 from vlsd.errors import UsageError, check_writable
 
 if TYPE_CHECKING:
@@ -36,6 +37,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     add_training_options(p)
     p.add_argument("--stride", type=int, default=1, help="use every n-th manoeuvre (quick runs)")
     p.add_argument("--accel-source", choices=("vdc2", "accs", "wheel"), default="wheel")
+    add_truck_option(p)
     p.add_argument(
         "--conditions",
         choices=("flat", "random"),
@@ -105,7 +107,9 @@ def _do_train(args: argparse.Namespace) -> int:
     from vlsd.pipeline import FEATURES, PipelineConfig
     from vlsd.train.loop import train
     from vlsd.truck import REFERENCE_TRUCK
+    from vlsd.truck.profile import METADATA_KEY
 
+    truck = reference_truck_only(args.truck, "train")
     if not 0 < args.range_t <= 10:
         raise UsageError(f"--range-t: expected a load range in (0, 10] t, but got {args.range_t}")
     if not args.output.endswith(".npz"):
@@ -129,6 +133,7 @@ def _do_train(args: argparse.Namespace) -> int:
         **config.spec(),
         "feature_units": [f.rsplit("_", 1)[-1] for f in FEATURES],
         "mass_range_kg": [masses[0], masses[-1]],
+        METADATA_KEY: truck.metadata(),
         "truck": {
             "name": "reference truck (VECTO class 2 rigid 4x2, docs/simulator.md)",
             "curb_mass_kg": REFERENCE_TRUCK.curb_mass_kg,
