@@ -5,9 +5,9 @@
 # a public copy of VECTO's sources) and VectoCore/VectoCore/Resources/Declaration/Wheels.csv.
 # docs/trucks.md gives the same sources as a table.
 name: class2-rigid
-description: VECTO generic class-2 rigid truck 4x2 (N2, 11.99 t), 6.8 t curb mass
-vehicle_class: vecto-class-2-rigid
-combination: rigid
+description: VECTO generic class-2 rigid truck 4x2 (N2, 11.99 t), 6.8 t curb mass  # see above
+vehicle_class: vecto-class-2-rigid  # VECTO HDV group 2, rigid truck 4x2
+combination: rigid         # no trailer: CVW carries the estimate in SPN 1585 and 1760
 
 masses:
   curb_mass_kg: 6800         # the seed paper's truck (VECTO: 4,670 kg chassis + 1,900 kg body)
@@ -16,8 +16,8 @@ masses:
 
 engine:                      # VECTO: 6.87 l, 175 kW at 2,200 rpm (175kW.vfld)
   speed_rpm:           [600, 800, 1000, 1200, 1400, 1600, 1800, 2000, 2200, 2400, 2500, 2600]
-  full_load_torque_nm: [478, 666, 852, 956, 956, 956, 895, 826, 760, 649, 566, 0]
-  motoring_torque_nm:  [-35, -43, -49, -59, -68, -77, -82, -88, -99, -107, -111, -116]
+  full_load_torque_nm: [478, 666, 852, 956, 956, 956, 895, 826, 760, 649, 566, 0]  # VECTO
+  motoring_torque_nm:  [-35, -43, -49, -59, -68, -77, -82, -88, -99, -107, -111, -116]  # VECTO
   idle_rpm: 600              # VECTO
   inertia_kgm2: 3.565        # VECTO
   torque_lag_s: 0.15         # assumed: first-order lag of the fuelled torque fraction

@@ -8,9 +8,9 @@
 #   [WHL]  VectoCore/VectoCore/Resources/Declaration/Wheels.csv
 # "derived" and "assumed" mark what these files do not give. docs/trucks.md has the same table.
 name: class5-tractor
-description: VECTO generic class-5 tractor 4x2 with the standard semitrailer ST1 (40 t GCW)
-vehicle_class: vecto-class-5-tractor
-combination: tractor-semitrailer
+description: VECTO generic class-5 tractor 4x2 with VECTO standard semitrailer ST1  # above
+vehicle_class: vecto-class-5-tractor  # VECTO HDV group 5, tractor 4x2
+combination: tractor-semitrailer  # CVW: the combination in SPN 1760, SPN 1585 not available
 
 masses:
   curb_mass_kg: 15729        # [VVEH] tractor curb 8,229 kg + [ST1] semitrailer curb 7,500 kg
@@ -19,8 +19,8 @@ masses:
 
 engine:                      # [DECL] 325 kW 12.7 l, FullLoadAndDragCurve read at its corners
   speed_rpm:           [600, 800, 1000, 1200, 1400, 1600, 1800, 2000, 2100, 2200]
-  full_load_torque_nm: [1188, 1661, 2134, 2134, 2134, 1928, 1722, 1253, 1019, 0]
-  motoring_torque_nm:  [-138, -143, -152, -165, -187, -216.84, -244, -278, -295, -312]
+  full_load_torque_nm: [1188, 1661, 2134, 2134, 2134, 1928, 1722, 1253, 1019, 0]  # [DECL]
+  motoring_torque_nm:  [-138, -143, -152, -165, -187, -216.84, -244, -278, -295, -312]  # [DECL]
   idle_rpm: 600              # [VENG] IdlingSpeed
   inertia_kgm2: 5.1498       # [VENG] Inertia
   torque_lag_s: 0.15         # assumed, as for the class-2 truck
@@ -40,13 +40,13 @@ axle:
   # [DECL] Axlegear TorqueLossMap at 2,112 rpm input: 123.8 Nm at 3,911.7 Nm and 278.4 Nm at
   # 11,642.1 Nm; the no-load loss is derived by extending that straight line to 0 Nm.
   loss_input_torque_nm: [0, 3911.7, 11642.1]
-  loss_nm: [45.6, 123.8, 278.4]
+  loss_nm: [45.6, 123.8, 278.4]  # [DECL], the first derived
 
 wheels:                      # tractor 315/70 R22.5 ([DECL]), semitrailer 385/65 R22.5 ([ST1])
   radius_m: 0.492            # [WHL] 315/70 R22.5: d 1,014 mm x F 3.05 / (2 pi) = 0.4922 m
   # derived: 6 tractor wheels x 14.9 kg m2 and 6 trailer wheels x 19.2 kg m2 ([WHL]), the mean
   inertia_kgm2: 17.05
-  count: 12
+  count: 12                  # [DECL] 6 tractor wheels + [ST1] 6 trailer wheels
   front_axle_share: 0.20     # [ST1] towing_axle_load_lh_1: 20 %
   front_tyres: 2             # [DECL] axle 1: single tyres
   front_rrc: 0.0055          # [DECL] axle 1 RRCDeclared

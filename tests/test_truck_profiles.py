@@ -1,0 +1,283 @@
+"""Truck profiles (issue 10): the shipped ones, their checks, the model/profile check, and the
+tractor-semitrailer driven by the simulator, gated in its top gear and published as CVW."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from support import write_tiny_model
+
+from vlsd.config import parse_config
+from vlsd.errors import ConfigError, DataError
+from vlsd.j1939.codec import Codec
+from vlsd.model.file import read_metadata
+from vlsd.models import shipped
+from vlsd.pipeline import Pipeline, PipelineConfig
+from vlsd.publish import cvw_payload
+from vlsd.sim.cycle import SpeedTrace
+from vlsd.sim.drivers import Manoeuvre
+from vlsd.sim.ecu import SensorConfig
+from vlsd.sim.output import write_log
+from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, RunSpec
+from vlsd.truck import REFERENCE_TRUCK
+from vlsd.truck.profile import (
+    ProfileError,
+    check_model_profile,
+    load_profile,
+    parse_profile,
+    profile_path,
+)
+
+TRACTOR = load_profile("class5-tractor")
+RIGID = load_profile("class2-rigid")
+
+
+def shipped_document(name: str) -> dict[str, object]:
+    doc = yaml.safe_load(profile_path(name).read_text())
+    assert isinstance(doc, dict)
+    return doc
+
+
+def test_the_default_profile_is_the_reference_truck() -> None:
+    # Every field equal (and of the same type), so the simulator's bytes cannot change.
+    assert RIGID.params == REFERENCE_TRUCK
+    for field in REFERENCE_TRUCK.__dataclass_fields__:
+        assert type(getattr(RIGID.params, field)) is type(getattr(REFERENCE_TRUCK, field))
+    assert (RIGID.combination, RIGID.gearbox) == ("rigid", "manual")
+
+
+def test_the_tractor_profile_is_a_12_speed_semitrailer_combination() -> None:
+    p = TRACTOR.params
+    assert (TRACTOR.combination, TRACTOR.gearbox) == ("tractor-semitrailer", "automated")
+    assert len(p.gear_ratios) == 12 and p.top_gear == 12 and p.gear_ratios[-1] == 1.0
+    assert 14_000 <= p.curb_mass_kg < 16_000 and p.max_laden_mass_kg == 40_000
+    # The semitrailer's axles carry weight: more tyres roll, so the combined coefficient
+    # differs from the tractor's two axles alone.
+    solo = replace(p, trailer_axle_share=0.0, tyres_trailer=0)
+    assert p.rolling_resistance_coefficient(30_000) != solo.rolling_resistance_coefficient(30_000)
+    assert TRACTOR.digest != RIGID.digest
+
+
+def test_every_shipped_value_names_its_source() -> None:
+    # Each value carries a comment (its source, or "assumed" / "derived"), on its line or on
+    # the line above (a curve's, a section's).
+    for name in ("class2-rigid", "class5-tractor"):
+        previous = ""
+        for line in profile_path(name).read_text().splitlines():
+            text = line.strip()
+            if text and not text.startswith("#") and not text.endswith(":"):
+                assert "#" in text or "#" in previous, f"{name}: {text}"
+            previous = text or previous
+
+
+def mutate(doc: dict[str, object], path: str, value: object) -> dict[str, object]:
+    """A copy of `doc` with the dotted key `path` set to `value` (None: removed)."""
+    out = json.loads(json.dumps(doc))
+    *sections, key = path.split(".")
+    node = out
+    for s in sections:
+        node = node[s]
+    if value is None:
+        del node[key]
+    else:
+        node[key] = value
+    return out
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "words"),
+    [
+        ("masses.curb_mass_t", 6.8, ["masses.curb_mass_t", "unknown key"]),  # a wrong unit
+        ("masses.curb_mass_kg", None, ["masses.curb_mass_kg", "missing"]),
+        ("masses.curb_mass_kg", "6800 kg", ["masses.curb_mass_kg", "'6800 kg'"]),
+        ("masses.curb_mass_kg", 13_000, ["curb_mass_kg < max_laden_mass_kg"]),
+        ("engine.speed_rpm", [600, 800, 800] + [1000] * 9, ["engine.speed_rpm", "rising"]),
+        ("engine.motoring_torque_nm", [-35, -30] + [-40] * 10, ["motoring", "non-rising"]),
+        ("engine.full_load_torque_nm", [478, 666], ["full_load_torque_nm", "list of 12"]),
+        ("engine.idle_rpm", 300, ["engine.idle_rpm", "600..2600"]),
+        ("gearbox.ratios", [6.7, 3.8, 3.8, 1.48, 1.0, 0.73], ["gearbox.ratios", "falling"]),
+        ("gearbox.top_gear", 7, ["gearbox.top_gear", "1..6", "7"]),
+        ("gearbox.kind", "cvt", ["gearbox.kind", "manual, automated"]),
+        ("axle.loss_input_torque_nm", [10, 1990, 4919], ["axle.loss_input_torque_nm", "0 Nm"]),
+        ("wheels.radius_m", 0, ["wheels.radius_m", "in (0.1, 2]"]),
+        ("wheels.front_axle_share", 1.0, ["axle shares"]),
+        ("combination", "tractor-semitrailer", ["wheels.trailer_tyres", "semitrailer"]),
+        ("body", None, ["body", "missing"]),
+        ("name", "Class 2", ["name", "lower-case"]),
+    ],
+)
+def test_a_bad_profile_is_refused_in_one_line_naming_file_and_key(
+    tmp_path: Path, path: str, value: object, words: list[str]
+) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(mutate(shipped_document("class2-rigid"), path, value)))
+    with pytest.raises(ProfileError) as err:
+        load_profile(str(bad))
+    text = str(err.value)
+    assert "\n" not in text and text.startswith(f"truck profile {bad}: ")
+    for word in words:
+        assert word in text
+    assert err.value.exit_code == 78
+
+
+def test_a_profile_that_is_no_file_or_no_yaml_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ProfileError, match="shipped profile .* or a profile file"):
+        load_profile(str(tmp_path / "none.yaml"))
+    twice = tmp_path / "twice.yaml"
+    twice.write_text("name: a\nname: b\n")
+    with pytest.raises(ProfileError, match="name: expected each key once"):
+        load_profile(str(twice))
+
+
+def test_a_profile_file_gives_its_truck(tmp_path: Path) -> None:
+    doc = mutate(shipped_document("class2-rigid"), "axle.final_drive_ratio", 3.9)
+    doc = mutate(doc, "name", "my-rigid")
+    path = tmp_path / "mine.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    mine = load_profile(str(path))
+    assert mine.name == "my-rigid" and mine.params.final_drive == 3.9
+    assert mine.params.gear_ratios == REFERENCE_TRUCK.gear_ratios
+    assert parse_profile(doc).digest == mine.digest != RIGID.digest
+
+
+# -- models and profiles ----------------------------------------------------------------------
+
+
+def test_a_shipped_model_without_the_key_is_taken_for_the_class2_profile() -> None:
+    metadata = read_metadata(shipped())
+    assert "truck_profile" not in metadata
+    check_model_profile(metadata, RIGID)  # accepted
+    with pytest.raises(DataError) as err:
+        check_model_profile(metadata, TRACTOR, "model N4.npz")
+    text = str(err.value)
+    assert err.value.exit_code == 65 and "\n" not in text
+    assert "class5-tractor" in text and "'class2-rigid'" in text
+
+
+def test_a_model_is_refused_with_another_profile_unless_made_for_the_class() -> None:
+    made = {"truck_profile": TRACTOR.metadata()}
+    check_model_profile(made, TRACTOR)
+    with pytest.raises(DataError, match="made for truck profile class2-rigid"):
+        check_model_profile(made, RIGID)
+    # Same name, other parameters: another truck.
+    other = {"truck_profile": {"name": "class5-tractor", "digest": "0" * 16}}
+    with pytest.raises(DataError, match="0000000000000000"):
+        check_model_profile(other, TRACTOR)
+    for_class = {"truck_profile": {"class": TRACTOR.vehicle_class}}
+    check_model_profile(for_class, TRACTOR)
+    with pytest.raises(DataError, match="trucks of class vecto-class-2-rigid"):
+        check_model_profile(for_class, RIGID)
+
+
+def test_the_config_takes_the_profile_and_its_defaults() -> None:
+    truck = parse_config({"truck": {"profile": "class5-tractor"}}).truck
+    assert (truck.profile, truck.top_gear, truck.curb_mass_kg) == ("class5-tractor", 12, 15729.0)
+    given = parse_config({"truck": {"profile": "class5-tractor", "top_gear": 11}}).truck
+    assert given.top_gear == 11
+    assert parse_config({}).truck.top_gear == REFERENCE_TRUCK.top_gear
+    with pytest.raises(ConfigError, match=r"^config: truck.profile: expected a shipped profile"):
+        parse_config({"truck": {"profile": "class9"}})
+
+
+def test_cvw_of_a_tractor_semitrailer_carries_the_combination_only() -> None:
+    codec = Codec.default()
+    cvw = codec.group("CVW")
+    rigid = codec.decode_payload(cvw, cvw_payload(9000.0))
+    combination = codec.decode_payload(cvw, cvw_payload(30000.0, semitrailer=True))
+    assert rigid["powered_vehicle_weight_kg"] == rigid["gross_combination_weight_kg"] == 9000.0
+    assert combination["gross_combination_weight_kg"] == 30000.0
+    assert combination["powered_vehicle_weight_kg"] is None  # "not available"
+
+
+# -- the simulator and the gate ---------------------------------------------------------------
+
+
+def test_both_profiles_simulate_and_the_default_makes_the_same_bytes() -> None:
+    m = Manoeuvre(80.0, 0.0, 1.0, 1.0)
+    default = list(ManoeuvreRun(RunSpec(mass_kg=9000.0, seed=3), m).frames())
+    rigid = list(ManoeuvreRun(RunSpec(mass_kg=9000.0, seed=3, params=RIGID.params), m).frames())
+    assert rigid == default
+    tractor = ManoeuvreRun(RunSpec(mass_kg=30000.0, seed=3, params=TRACTOR.params), m)
+    frames = list(tractor.frames())
+    gears = {row[TRUTH_COLUMNS.index("gear")] for row in tractor.truth}
+    assert gears == {12} and len(frames) > 1000
+    speed = [row[TRUTH_COLUMNS.index("speed_mps")] for row in tractor.truth]
+    assert speed[-1] > speed[0]  # full pedal pulls 30 t in 12th
+
+
+def tractor_drive(tmp_path: Path) -> Path:
+    """A 30 t tractor-semitrailer accelerating from 60 to 85 km/h and cruising: its log."""
+    t = np.arange(0.0, 121.0)
+    v_kmh = np.minimum(60.0 + t * 25.0 / 50.0, 85.0)
+    run = CycleRun(
+        RunSpec(
+            mass_kg=30000.0,
+            seed=5,
+            params=TRACTOR.params,
+            sensors=SensorConfig(gearbox=TRACTOR.gearbox),
+        ),
+        SpeedTrace(t, v_kmh / 3.6),
+    )
+    path = tmp_path / "tractor.log"
+    write_log(path, run.frames(), run.truth, TRUTH_COLUMNS)
+    gears = [row[TRUTH_COLUMNS.index("gear")] for row in run.truth]
+    assert gears[0] < 12 and gears[-1] == 12  # it shifts up through the AMT's gears
+    return path
+
+
+def vlsd(*argv: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "vlsd", *argv], capture_output=True, text=True, timeout=300
+    )
+
+
+def test_the_tractor_is_gated_in_its_top_gear_and_replayed_with_its_model(
+    tmp_path: Path,
+) -> None:
+    log = tractor_drive(tmp_path)
+    from vlsd.logs import read_log
+
+    for top_gear, accepted in ((12, True), (6, False)):
+        pipe = Pipeline(PipelineConfig(top_gear=top_gear))
+        for msg in read_log(log):
+            if msg.is_extended_id and not msg.is_error_frame:
+                pipe.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data))
+        stats = pipe.stats()
+        assert (stats.samples_accepted > 300) is accepted
+        assert stats.rejections["clutch_open"] > 0  # AMT shifts: ETC1/ETC2, no clutch switch
+
+    model = write_tiny_model(
+        tmp_path / "tractor.npz",
+        PipelineConfig(top_gear=12),
+        truck_profile=TRACTOR.metadata(),
+    )
+    done = vlsd("replay", str(log), "--truck", "class5-tractor", "--model", str(model), "--json")
+    assert done.returncode == 0, done.stderr
+    summary = json.loads(done.stdout.splitlines()[-1])
+    assert summary["summary"] and summary["samples_accepted"] > 300
+    refused = vlsd("replay", str(log), "--model", str(model))  # --truck class2-rigid
+    assert refused.returncode == 65 and "Traceback" not in refused.stderr
+    assert refused.stderr.count("\n") == 1 and "class2-rigid" in refused.stderr
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ("demo", "--truck", "class5-tractor"),
+        ("train", "--truck", "class5-tractor", "-o", "x.npz"),
+        ("evaluate", "--truck", "class5-tractor"),
+        ("simulate", "cycle", "--truck", "nonesuch", "--mass-kg", "9000", "-o", "x.log"),
+    ],
+)
+def test_commands_say_in_one_line_what_they_cannot_do_for_a_truck(argv: tuple[str, ...]) -> None:
+    done = vlsd(*argv)
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
+    assert done.returncode in (64, 65, 78) and len(errors) == 1 and "Traceback" not in done.stderr
+    assert "class5-tractor" in errors[0] or "nonesuch" in errors[0]
