@@ -60,3 +60,42 @@ def test_cache_by_content_hash(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     assert digest(DatasetSpec(range_t=1, masses=2, manoeuvre_stride=110, seed=1), CONFIG) != (
         first.digest
     )
+
+
+def test_random_conditions_are_seeded_and_span_roads_and_winds() -> None:
+    """Every run of a "random" grid has its own road and wind, the same for the same seed;
+    grades stay within the motorway's +-5 %, winds within 8 m/s; "flat" is the paper's road."""
+    from vlsd.sim.road import parse_road
+    from vlsd.sim.wind import parse_wind
+
+    spec = DatasetSpec(range_t=4, conditions="random")
+    drawn = [spec.run_conditions(k) for k in range(300)]
+    assert drawn == [spec.run_conditions(k) for k in range(300)]
+    assert drawn != [DatasetSpec(range_t=4, conditions="random", seed=1).run_conditions(k)
+                     for k in range(300)]  # fmt: skip
+    kinds = {(road.split(":")[0], wind.split(":")[0]) for road, wind in drawn}
+    assert {r for r, _ in kinds} == {"flat", "grade", "hills"}
+    assert {w for _, w in kinds} == {"calm", "head", "tail", "gusts"}
+    for road, wind in drawn:
+        grade = parse_road(road, 3)
+        g = 0.0 if grade is None else max(abs(grade(x)) for x in range(0, 3000, 25))
+        assert g <= np.arctan(0.05) + 1e-12
+        w = parse_wind(wind, 3)
+        assert abs(w if isinstance(w, float) else w.mean_mps) <= 8.0
+    assert DatasetSpec(range_t=4).run_conditions(7) == ("flat", "calm")
+    with pytest.raises(ValueError, match="Expected conditions one of flat, random"):
+        DatasetSpec(range_t=4, conditions="hilly")
+
+
+def test_random_conditions_change_the_windows_not_the_grid(dataset_pair) -> None:  # type: ignore[no-untyped-def]
+    """The same manoeuvres at the same masses on random roads: other torques for the same
+    pulls (the grade and wind act), the flat dataset unchanged."""
+    flat, _ = dataset_pair
+    rough = build(
+        DatasetSpec(range_t=4, masses=2, manoeuvre_stride=40, conditions="random"),
+        CONFIG, workers=1, cache=False, progress=False,
+    )  # fmt: skip
+    assert rough.digest != flat.digest
+    assert set(rough.y.tolist()) == {6800.0, 10800.0}
+    torque = 3  # FEATURES: speed, accel, engine speed, torque, pedal
+    assert not np.allclose(rough.x[:1, :, torque], flat.x[:1, :, torque])

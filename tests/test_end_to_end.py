@@ -28,6 +28,7 @@ def test_evaluate_one_mass_against_its_truth(
     """The shipped N4 on the tailored WLTC at the curb mass only (a mass step past the 4 t
     range leaves one mass), without the RLS baseline."""
     args = [str(models.shipped()), "--mass-step-kg", "5000", "--no-rls", "--workers", "1"]
+    args += ["--conditions", "flat"]  # the paper's road (tests/test_evaluate_conditions: others)
     assert main(["evaluate", *args, "-o", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "evaluation.json").read_text())
     truth_kg = 6800.0

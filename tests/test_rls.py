@@ -220,3 +220,43 @@ def test_bad_input() -> None:
         RlsMassEstimator(gear=7)
     with pytest.raises(ValueError, match="accel_from"):
         RlsMassEstimator(accel_from="gps")
+
+
+def _grade_windows(grade_pct: float, accel_source: str = "wheel") -> tuple[np.ndarray, np.ndarray]:
+    """Windows of three of the paper's pulls at two masses on a constant grade, through the
+    pipeline (the accelerometer's offset set to 0: the grade alone is measured)."""
+    from vlsd.dataset import road_and_wind_spec
+    from vlsd.sim.ecu import SensorConfig
+
+    xs, ms = [], []
+    exact = SensorConfig(accel_bias_sigma_mps2=0.0)
+    pulls = (Manoeuvre(65.0, 0.0, 1.0, 1.0), Manoeuvre(70.0, 0.0, 0.8, 2.0),
+             Manoeuvre(62.0, 1.0, 0.5, 1.0))  # fmt: skip
+    for mass in (7500.0, 10000.0):
+        for pull in pulls:
+            spec = road_and_wind_spec(mass, 5, f"grade:{grade_pct}", "calm", sensors=exact)
+            run = ManoeuvreRun(spec, pull)
+            windows, _ = windows_of(run.frames(), PipelineConfig(accel_source=accel_source))
+            xs += [w.x for w in windows]
+            ms += [mass] * len(windows)
+    return np.stack(xs), np.array(ms)
+
+
+@pytest.mark.parametrize("grade_pct", [2.0, -2.0])
+def test_mass_and_grade_rls_finds_a_known_grade(grade_pct: float) -> None:
+    """On a constant grade the mass-only RLS takes the grade's force for mass (tens of %); the
+    two-stage RLS finds the grade within 0.5 %-points in every window, and the accelerometer's
+    grade (VDC2 minus the wheel speed's derivative) within 0.25."""
+    from vlsd.rls import RlsMassGradeEstimator
+
+    xs, masses = _grade_windows(grade_pct)
+    mass_only = RlsMassEstimator().estimate_windows(xs)
+    assert np.median(np.abs(mass_only - masses) / masses) > 0.15
+    both = RlsMassGradeEstimator()
+    both.estimate_windows(xs)
+    assert np.abs(100 * both.window_grades - grade_pct).max() < 0.5
+    xs_vdc2, masses_vdc2 = _grade_windows(grade_pct, "vdc2")
+    measured = RlsMassGradeEstimator(grade_from="accelerometer")
+    est = measured.estimate_windows(xs_vdc2)
+    assert np.abs(100 * measured.window_grades - grade_pct).max() < 0.25
+    assert np.median(np.abs(est - masses_vdc2) / masses_vdc2) < 0.05

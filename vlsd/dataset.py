@@ -138,7 +138,9 @@ def _source_digest() -> str:
     their syntax tree, so comments and formatting do not invalidate a cache."""
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    parts = [root / "dataset.py", root / "truck.py", root / "data" / "vlsd.dbc"]
+    parts = [root / "dataset.py", root / "data" / "vlsd.dbc"]
+    parts += [root / "truck.py"] if (root / "truck.py").exists() else []  # module or package
+    parts += sorted((root / "truck").glob("*.py"))
     parts.append(root / "data" / "wltc_class2.csv")
     parts += [root / "j1939" / f for f in ("codec.py", "ids.py", "signals.py", "tp.py", "name.py")]
     for sub in ("sim", "pipeline"):
