@@ -26,8 +26,9 @@ def test_evaluate_one_mass_against_its_truth(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The shipped N4 on the tailored WLTC at the curb mass only (a mass step past the 4 t
-    range leaves one mass), without the RLS baseline."""
+    range leaves one mass), on the flat road only, without the RLS baseline."""
     args = [str(models.shipped()), "--mass-step-kg", "5000", "--no-rls", "--workers", "1"]
+    args += ["--conditions", "flat"]
     args += ["--conditions", "flat"]  # the paper's road (tests/test_evaluate_conditions: others)
     assert main(["evaluate", *args, "-o", str(tmp_path)]) == 0
     result = json.loads((tmp_path / "evaluation.json").read_text())
@@ -43,6 +44,12 @@ def test_evaluate_one_mass_against_its_truth(
     # T6 brakes firmly: judged as in the paper, and marked as refused by the daemon's gate
     assert result["gate"] == {"6800/T6": ["braking"]}
     assert result["table"]["N4"]["T6"]["gate_would_refuse"] == 1
+    # The daemon's published estimate over the whole cycle, from its first value on
+    published = result["conditions"]["flat"]["published"]["N4"]
+    assert (published["masses"], published["never"]) == (1, 0)
+    assert published["worst_pct"] <= TOLERANCE_PCT
+    final_kg = published["runs"]["6800"]["final_kg"]
+    assert abs(final_kg - truth_kg) <= TOLERANCE_PCT / 100 * truth_kg
     assert "| N4 |" in capsys.readouterr().out
     assert (tmp_path / "evaluation.md").read_text().count("| N4 |") == 1
     assert (tmp_path / "evaluation.png").stat().st_size > 1000
