@@ -86,7 +86,7 @@ LEAN = ("run", "demo")
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     command = chosen_command(argv)
-    if command in (*LEAN, "replay", "evaluate"):
+    if command in (*LEAN, "replay", "evaluate", "fleet"):
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if command in LEAN:
         sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]
