@@ -281,3 +281,16 @@ def test_commands_say_in_one_line_what_they_cannot_do_for_a_truck(argv: tuple[st
     errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
     assert done.returncode in (64, 65, 78) and len(errors) == 1 and "Traceback" not in done.stderr
     assert "class5-tractor" in errors[0] or "nonesuch" in errors[0]
+
+
+def test_the_daemon_refuses_a_model_made_for_another_truck(tmp_path: Path) -> None:
+    config = tmp_path / "vlsd.yaml"
+    config.write_text(
+        "bus: {interface: virtual, channel: profiles}\n"
+        "truck: {profile: class5-tractor}\n"
+        "state_file: null\n"
+    )
+    done = vlsd("run", "--config", str(config))
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
+    assert done.returncode == 65 and "Traceback" not in done.stderr
+    assert len(errors) == 1 and "truck profile class5-tractor" in errors[0]

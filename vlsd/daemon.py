@@ -185,8 +185,8 @@ class Daemon:
         path = cfg.model_path()
         model = load_model(str(path))
         pipeline_config = cfg.pipeline_config()
-        _check_truck_settings(cfg, model.metadata.get("gate"), path.name)
         check_model_profile(model.metadata, self.truck, f"model {path}")
+        _check_truck_settings(cfg, model.metadata.get("gate"), path.name)
         session = Session(model, pipeline_config, cfg.aggregate_config(), held)
         log.info(
             "model %s: %d parameters, %s Hz, %d-sample windows",

@@ -322,7 +322,7 @@ def check_model_profile(
     raise DataError(
         f"{name}: expected a model made for truck profile {profile.name} ({profile.digest}), "
         f"but it was made for {declared.get('name')!r} ({declared.get('digest')}); "
-        "give --truck for its profile or a model made for this one"
+        "give its profile (--truck, truck.profile) or a model made for this one"
     )
 
 
