@@ -18,6 +18,9 @@ The metadata carries everything needed to use the weights (nanoGPT's checkpoint 
     sample_rate_hz, window_len the windows the model was trained on
     gate                       the window gate's settings (opaque to this module)
     mass_range_kg, truck       what the training data covered
+    truck_profile              the truck profile it was made for: {"name", "digest"}, or
+                               {"class"} for a model of a class of trucks (vlsd.truck.profile;
+                               absent: made before profiles, for class2-rigid)
     dataset_sha256             the dataset the model was trained on
     train_command, vlsd_version
     training                   summary: epochs, best epoch, best validation loss, seed, wall time...
