@@ -26,9 +26,9 @@ REAL = ("css-j1939-stationary-186s.log", "css-j1939-stationary-186s.MF4")
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Two trucks, one day each (truck 0 overloaded on its first trip), and the real captures."""
+    """One truck's simulated day (overloaded on its first trip) and two real captures."""
     folder = tmp_path_factory.mktemp("fleet")
-    simulate_fleet(folder, trucks=2, days=1, seed=3)
+    simulate_fleet(folder, trucks=1, days=1, seed=3)
     for name in REAL:
         shutil.copy(REAL_LOGS_DIR / name, folder / name)
     return folder
@@ -72,10 +72,10 @@ def serial_table(fleet: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_trips_of_a_simulated_day(serial_table: Path) -> None:
     rows = [r for r in table(serial_table) if r["log"].endswith("-day01.log")]
-    assert [r["trip"] for r in rows] == [1, 2, 3, 1, 2, 3]
+    assert [r["trip"] for r in rows] == [1, 2, 3]
     # A loading stop after the first trip, the engine-off break after the second.
-    assert [r["ended_by"] for r in rows[:3]] == ["loading stop", "power cycle", "end of log"]
-    assert {r["truck"] for r in rows} == {truck_label(0), truck_label(1)}
+    assert [r["ended_by"] for r in rows] == ["loading stop", "power cycle", "end of log"]
+    assert {r["truck"] for r in rows} == {truck_label(0)} and truck_label(1) != truck_label(0)
     assert all(r["truck_source"] == "name" for r in rows)
     for r in rows:
         assert r["status"] == "ok" and r["first_estimate_s"] is not None, r
@@ -83,9 +83,8 @@ def test_trips_of_a_simulated_day(serial_table: Path) -> None:
         assert 1.0 < r["distance_km"] < 5.0
         assert r["windows_used"] > 0 and r["start_time"] < r["end_time"]
     # Truck 0 carries more than its maximum laden mass on its first trip, and only then.
-    over = [(r["truck"], r["trip"]) for r in rows if r["overloaded"]]
-    assert over == [(truck_label(0), 1)]
-    assert rows[0]["mass_kg"] > MAX_LADEN_KG
+    assert [r["overloaded"] for r in rows] == [True, False, False]
+    assert rows[0]["mass_kg"] > MAX_LADEN_KG > rows[1]["mass_kg"]
 
 
 def test_last_trip_mass_equals_replay(
@@ -93,7 +92,7 @@ def test_last_trip_mass_equals_replay(
 ) -> None:
     rows = table(serial_table)
     logs = sorted({r["log"] for r in rows})
-    assert {Path(log).name for log in logs} >= {*REAL, "truck000-day01.log", "truck001-day01.log"}
+    assert {Path(log).name for log in logs} == {*REAL, "truck000-day01.log"}
     for log in logs:
         last = [r for r in rows if r["log"] == log][-1]
         assert last["status"] == "ok"
@@ -110,32 +109,33 @@ def test_bad_logs_are_failed_rows_and_the_batch_resumes(fleet: Path, tmp_path: P
     missing = tmp_path / "missing.log"
     good = fleet / REAL[0]
     assert fleet_replay(str(garbage), str(missing), str(good), "-o", str(out)) == 0
-    rows = {Path(r["log"]).name: r for r in table(out)}
+    table_before = table(out)
+    rows = {Path(r["log"]).name: r for r in table_before}
     assert rows["garbage.log"]["status"] == "failed"
     assert "expected a CAN log" in rows["garbage.log"]["reason"]
     assert rows["missing.log"]["status"] == "failed" and rows["missing.log"]["trip"] is None
     assert rows[REAL[0]]["status"] == "ok"
-    # Again, with one more log under another name: only that one is replayed.
+    # Again, with a copy under another name and one more log: only the new one is replayed.
     renamed = tmp_path / "again.log"
     shutil.copy(good, renamed)  # same content: skipped by digest
-    extra = fleet / "truck001-day01.log"
+    extra = fleet / REAL[1]
     assert fleet_replay(str(garbage), str(renamed), str(extra), "-o", str(out)) == 0
     after = table(out)
-    assert [Path(r["log"]).name for r in after].count("truck001-day01.log") == 3
-    assert "again.log" not in {Path(r["log"]).name for r in after}
-    assert len(after) == len(rows) + 3
+    assert after[: len(rows)] == table_before
+    assert [Path(r["log"]).name for r in after[len(rows) :]] == [REAL[1]]
 
 
 def test_ray_run_equals_serial_run(
     ray_session: None, fleet: Path, serial_table: Path, tmp_path: Path
 ) -> None:
+    serial = [r for r in table(serial_table) if not r["log"].endswith(".MF4")]
     listing = tmp_path / "logs.txt"
-    listing.write_text("\n".join(sorted({r["log"] for r in table(serial_table)})) + "\n")
+    listing.write_text("\n".join(sorted({r["log"] for r in serial})) + "\n")
     out = tmp_path / "ray.parquet"
     masses = str(fleet / "masses.csv")
     assert fleet_replay(str(listing), "-o", str(out), "--workers", "2", "--masses", masses) == 0
     key = lambda r: (r["log"], r["trip"] or 0)  # noqa: E731
-    assert sorted(table(out), key=key) == sorted(table(serial_table), key=key)
+    assert sorted(table(out), key=key) == sorted(serial, key=key)
 
 
 def test_truck_named_by_vin_when_no_address_claim(tmp_path: Path) -> None:

@@ -1,7 +1,8 @@
 """Running the per-log task over a batch: in this process, or as Ray tasks (one per log).
 
 `inputs` turns the command line's PATHs into logs: a log, a folder (its logs, recursively), a
-glob, or a list file (a text file naming one path, folder or glob a line; `#` starts a comment).
+glob, or a list file (a file that reads as no log, each line naming a path, folder or glob; `#`
+starts a comment).
 `run_batch` yields each log's rows as they come: serially in this process (`workers` 1 and no
 address: Ray is not even imported) or on Ray, local (`ray.init(num_cpus=workers)`, quiet, no
 dashboard) or joining the cluster at `address`. Each log is one task; a task that dies is a
@@ -24,14 +25,14 @@ from vlsd.logs import SUFFIXES, log_format
 Task = Callable[[str, FleetJob], list[dict[str, Any]]]
 INSTALL_HINT = "pip install 'vlsd[fleet]'"
 _GLOB_CHARS = frozenset("*?[")
-_LIST_SUFFIXES = (".txt", ".list", ".lst")
+MAX_LIST_BYTES = 64 << 20  # a list of a million paths
 
 
 def _is_log_name(path: Path) -> bool:
     suffixes = [s.lower() for s in path.suffixes]
     if suffixes[-1:] == [".gz"]:
         suffixes.pop()
-    if not suffixes or suffixes[-1] not in SUFFIXES:
+    if not suffixes or suffixes[-1] not in SUFFIXES or path.name.startswith("."):
         return False
     return not path.name.lower().endswith((".truth.csv", ".truth.csv.gz"))
 
@@ -52,7 +53,7 @@ def _folder_logs(folder: Path) -> list[str]:
     """The logs under a folder, by suffix (CSV files only when they read as CAN logs)."""
     found = []
     for p in sorted(folder.rglob("*")):
-        if not p.is_file() or not _is_log_name(p) or p.name.startswith("."):
+        if not p.is_file() or not _is_log_name(p):
             continue
         if ".csv" in [s.lower() for s in p.suffixes] and not _readable_log(p):
             continue
@@ -61,22 +62,25 @@ def _folder_logs(folder: Path) -> list[str]:
 
 
 def _list_entries(path: Path) -> list[str] | None:
-    """The entries of a list file, None when `path` is not one (a log, or anything else)."""
-    if path.suffix.lower() not in _LIST_SUFFIXES or _readable_log(path):
+    """The entries of a list file, None when `path` is not one: a file that is no log and whose
+    lines name paths (existing ones, globs, or names of logs)."""
+    if _readable_log(path):
         return None
     try:
-        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+        with open(path, encoding="utf-8", errors="replace") as f:
+            lines = f.read(MAX_LIST_BYTES).splitlines()
     except OSError:
         return None
-    entries = [line.split("#", 1)[0].strip() for line in lines]
-    entries = [e for e in entries if e]
+    entries = [e for e in (line.split("#", 1)[0].strip() for line in lines) if e]
     out = []
     for entry in entries:
         p = Path(entry)
         if not p.is_absolute() and not p.exists() and not _GLOB_CHARS & set(entry):
             p = path.parent / entry
+        if not (p.exists() or _GLOB_CHARS & set(entry) or _is_log_name(p)):
+            return None  # a line that names nothing: not a list
         out.append(str(p))
-    return out
+    return out or None
 
 
 def inputs(paths: list[str], depth: int = 0) -> list[str]:

@@ -78,6 +78,7 @@ def file_label(path: str) -> str:
 class _Trip:
     """One trip while it is read."""
 
+    stats_at_start: SessionStats  # the session's counts when it began
     start_s: float | None = None
     end_s: float | None = None
     messages: int = 0
@@ -86,7 +87,6 @@ class _Trip:
     windows_used: int = 0
     first_estimate_t: float | None = None
     last_published: Published | None = None
-    stats_at_start: SessionStats | None = None
     ended_by: str = "end of log"
 
 
@@ -110,7 +110,7 @@ class _Watch:
         self._last_t: float | None = None
         self._speed_t: float | None = None
         self._speed_mps = 0.0
-        self.trip = _Trip(stats_at_start=self.session.stats())
+        self.trip = _Trip(self.session.stats())
 
     def through(self, messages: Iterator[can.Message]) -> Iterable[can.Message]:
         for msg in messages:
@@ -169,7 +169,7 @@ class _Watch:
             return
         trip.ended_by = why
         self.trips.append(trip)
-        self.trip = _Trip(stats_at_start=self.session.stats())
+        self.trip = _Trip(self.session.stats())
 
     def add_window(self, t_end_s: float, used: bool, published: Published) -> None:
         trip = self.trip
@@ -224,7 +224,6 @@ def _reason(trip: _Trip, stats: SessionStats, config: PipelineConfig) -> str:
 def _row(
     trip: _Trip, number: int, published: Published, end: SessionStats, job: FleetJob
 ) -> dict[str, Any]:
-    assert trip.stats_at_start is not None
     stats = _within(end, trip.stats_at_start, published)
     first = trip.first_estimate_t
     return {
@@ -237,7 +236,7 @@ def _row(
         "mass_kg": _round(published.mass_kg),
         "spread_kg": _round(published.spread_kg),
         "state": published.state,
-        "windows": stats.windows,
+        "windows": trip.windows,
         "windows_used": trip.windows_used,
         "first_estimate_s": None
         if first is None or trip.start_s is None
@@ -262,9 +261,12 @@ def log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
         truck, source = watch.truck(path)
         rows = []
         for k, trip in enumerate(trips, start=1):
-            last = k == len(trips)
-            published = end.published if last else trip.last_published or _between(trips, k, end)
-            row = _row(trip, k, published, end if last else _stats_after(trips, k, end), job)
+            # The counts when the trip ended: those the next one began with (the last: the end).
+            after = trips[k].stats_at_start if k < len(trips) else end
+            published = after.published
+            if k < len(trips) and trip.last_published is not None:
+                published = trip.last_published  # before a loading stop cleared it
+            row = _row(trip, k, published, after, job)
             rows.append({"truck": truck, "truck_source": source, **row})
         return rows
     except Exception as exc:  # a bad log is a row, never the end of the batch
@@ -283,18 +285,8 @@ def _merge_standstills(trips: list[_Trip]) -> list[_Trip]:
         before = out[-1]
         before.end_s, before.ended_by = trip.end_s, trip.ended_by
         before.messages += trip.messages
+        before.distance_m += trip.distance_m
     return out
-
-
-def _stats_after(trips: list[_Trip], k: int, end: SessionStats) -> SessionStats:
-    """The session's counts when trip `k` (1-based) ended: those at the next trip's start."""
-    nxt = trips[k].stats_at_start
-    return nxt if nxt is not None else end
-
-
-def _between(trips: list[_Trip], k: int, end: SessionStats) -> Published:
-    """What was published at the end of trip `k`, a trip without windows."""
-    return _stats_after(trips, k, end).published
 
 
 def failed_row(path: str, reason: str) -> dict[str, Any]:
