@@ -3,8 +3,10 @@ final mass as `vlsd replay --json`, failures as rows, resuming by digest, Ray eq
 
 from __future__ import annotations
 
+import gzip
 import json
 import shutil
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -17,18 +19,29 @@ from vlsd.cli import main
 from vlsd.fleet.simulate import MAX_LADEN_KG, simulate_fleet, truck_label
 from vlsd.fleet.trips import PGN_VI
 from vlsd.j1939.tp import bam_frames
+from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.output import write_log
+from vlsd.sim.scenario import ManoeuvreRun, RunSpec
 
 pq = pytest.importorskip("pyarrow.parquet")
 
 REAL = ("css-j1939-stationary-186s.log", "css-j1939-stationary-186s.MF4")
+DRIVES = ("drive.log.gz", "drive.blf")
 
 
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One truck's simulated day (overloaded on its first trip) and two real captures."""
+    """One truck's simulated day (overloaded on its first trip), a 31 s drive as gzipped
+    candump and as BLF, and two real captures."""
     folder = tmp_path_factory.mktemp("fleet")
     simulate_fleet(folder, trucks=1, days=1, seed=3)
+    run = ManoeuvreRun(RunSpec(mass_kg=9000.0, seed=3), Manoeuvre(62.0, 0.7, 0.7, 1.0, 30.0))
+    frames = list(run.frames())
+    write_log(folder / "drive.blf", frames)
+    write_log(folder / "drive.log", frames)
+    with open(folder / "drive.log", "rb") as f, gzip.open(folder / "drive.log.gz", "wb") as z:
+        shutil.copyfileobj(f, z)
+    (folder / "drive.log").unlink()
     for name in REAL:
         shutil.copy(REAL_LOGS_DIR / name, folder / name)
     return folder
@@ -92,7 +105,9 @@ def test_last_trip_mass_equals_replay(
 ) -> None:
     rows = table(serial_table)
     logs = sorted({r["log"] for r in rows})
-    assert {Path(log).name for log in logs} == {*REAL, "truck000-day01.log"}
+    assert {Path(log).name for log in logs} == {*REAL, *DRIVES, "truck000-day01.log"}
+    drives = [r for r in rows if Path(r["log"]).name in DRIVES]
+    assert [r["trip"] for r in drives] == [1, 1] and drives[0]["mass_kg"] is not None
     for log in logs:
         last = [r for r in rows if r["log"] == log][-1]
         assert last["status"] == "ok"
@@ -149,6 +164,16 @@ def test_truck_named_by_vin_when_no_address_claim(tmp_path: Path) -> None:
     (row,) = table(out)
     assert (row["truck"], row["truck_source"]) == (vin, "vin")
     assert row["mass_kg"] is None and row["reason"].startswith("no estimate")
+
+
+def test_without_ray_the_batch_cannot_run(
+    fleet: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
+    out = tmp_path / "t.parquet"
+    assert fleet_replay(str(fleet / REAL[0]), "-o", str(out), "--workers", "2") != 0
+    assert "pip install 'vlsd[fleet]'" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_the_batch_itself_failing_is_an_error(tmp_path: Path) -> None:
