@@ -114,18 +114,21 @@ def _do_replay(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     last_flush = start
     enabled = False if args.no_progress else None
-    with Progress(len(todo), "fleet replay", enabled=enabled) as bar:
-        for log, trips in run_batch(todo, job, args.workers, args.address):
-            new[log] = [
-                complete_row(t, log, digests[log], masses, args.max_laden_kg) for t in trips
-            ]
-            bar.update(suffix=f"{sum(len(v) for v in new.values())} trips")
-            if time.perf_counter() - last_flush > FLUSH_S:
-                write_table(args.output, rows + _in_order(new, order))
-                last_flush = time.perf_counter()
+    try:
+        with Progress(len(todo), "fleet replay", enabled=enabled) as bar:
+            for log, trips in run_batch(todo, job, args.workers, args.address):
+                new[log] = [
+                    complete_row(t, log, digests[log], masses, args.max_laden_kg) for t in trips
+                ]
+                bar.update(suffix=f"{sum(len(v) for v in new.values())} trips")
+                if time.perf_counter() - last_flush > FLUSH_S:
+                    write_table(args.output, rows + _in_order(new, order))
+                    last_flush = time.perf_counter()
+    finally:  # interrupted too: what is done stays done, the next run resumes after it
+        rows += _in_order(new, order)
+        if new:
+            write_table(args.output, rows)
     wall_s = time.perf_counter() - start
-    rows += _in_order(new, order)
-    write_table(args.output, rows)
     frames = sum(r.get("frames") or 0 for trips in new.values() for r in trips)
     for line in summary(rows):
         print(line)
