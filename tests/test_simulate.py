@@ -133,9 +133,8 @@ def test_other_log_formats_by_suffix(tmp_path: Path, suffix: str) -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["cycle", "--mass-kg", "-5"], "mass"),
+        (["cycle", "--mass-kg", "-5"], "--mass-kg: Expected a mass"),
         (["cycle", "--mass-kg", "90000"], "mass"),
-        (["tour", "--mass-kg", "9000"], "unknown scenario"),
         (["cycle"], "--mass-kg"),
         (["cycle", "--mass-kg", "9000", "--interface", "nosuchbus"], "interface"),
     ],

@@ -24,6 +24,7 @@ from vlsd.daemon import Daemon
 from vlsd.errors import DataError, UsageError
 from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import DEFAULT_ACCEL_SOURCE
+from vlsd.replay import explain
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import CycleRun, RunSpec
@@ -63,6 +64,18 @@ class Demo:
         self.rate = rate
         self.channel = f"vlsd-demo-{self.seed}"
         gate = metadata.get("gate", {})
+        spec = RunSpec(
+            mass_kg=self.mass_kg,
+            seed=self.seed,
+            params=p,
+            sensors=SensorConfig(gearbox=profile.gearbox),
+        )
+        try:
+            self.run = CycleRun(spec)  # checks the mass: before anything is created
+        except ValueError as exc:
+            raise UsageError(f"--mass-kg: {exc}") from None
+        # the daemon's state file lives as long as the drive (removed by `stop`)
+        self._state_dir = tempfile.TemporaryDirectory(prefix="vlsd-demo-")
         self.config = DaemonConfig(
             bus=BusConfig(interface="virtual", channel=self.channel),
             truck=TruckConfig(
@@ -72,18 +85,8 @@ class Demo:
                 accel_source=gate.get("accel_source", DEFAULT_ACCEL_SOURCE),
             ),
             model=model_path,
-            state_file=str(Path(tempfile.mkdtemp(prefix="vlsd-demo-")) / "state.json"),
+            state_file=str(Path(self._state_dir.name) / "state.json"),
         )
-        spec = RunSpec(
-            mass_kg=self.mass_kg,
-            seed=self.seed,
-            params=p,
-            sensors=SensorConfig(gearbox=profile.gearbox),
-        )
-        try:
-            self.run = CycleRun(spec)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
         self.truck_t_s = 0.0  # driving time of the latest frame sent
         self._bus_rx: can.BusABC | None = None
         self._daemon: Daemon | None = None
@@ -93,6 +96,17 @@ class Demo:
     @property
     def published(self) -> Published | None:
         return None if self._daemon is None else self._daemon.published
+
+    def reason(self) -> str:
+        """Why there is, or is not, an estimate so far: the sentence `vlsd replay` ends with."""
+        session = None if self._daemon is None else self._daemon.session
+        if session is None:
+            return ""
+        try:
+            stats = session.stats()
+        except RuntimeError:  # a counter grew while the daemon's thread fed a frame: next time
+            return ""
+        return explain(stats, session.config)
 
     def start(self) -> None:
         """Start the daemon on the virtual bus; return once it is ready (or raise its error)."""
@@ -155,7 +169,12 @@ class Demo:
             self._worker.join(10)
         if self._bus_rx is not None:
             self._bus_rx.shutdown()
+        self.close()
         return self.published
+
+    def close(self) -> None:
+        """Remove the drive's state file and its folder."""
+        self._state_dir.cleanup()
 
 
 __all__ = ["Demo"]

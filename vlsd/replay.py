@@ -132,6 +132,8 @@ def summarise(
         "frames": read["frames"],
         "bad_lines": read["bad_lines"],
         "read_errors": read["read_errors"],
+        "bus_errors": read["bus_errors"],
+        "bad_timestamps": read["bad_timestamps"],
         "t_first_s": t_first_s,
         "t_last_s": stats.last_t_s,
         "samples_accepted": stats.samples_accepted,

@@ -4,11 +4,14 @@ when it is the one chosen: `vlsd run` never loads the simulator, training or plo
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib
+import importlib.util
 import logging
 import os
 import sys
-from typing import TYPE_CHECKING
+import traceback
+from typing import TYPE_CHECKING, Any
 
 from vlsd import __version__
 from vlsd.errors import UsageError, VlsdError
@@ -25,7 +28,58 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("evaluate", "judge models on the tailored WLTC test cycle (T1-T6, 21 masses)"),
     "demo": ("demo", "simulated truck + daemon on a virtual bus, estimate beside the truth"),
     "fleet": ("fleet", "replay a fleet's logs into one table of trips (Parquet, CSV; Ray)"),
+    "calibrate": ("calibrate", "fit a truck's correction on its own trips of known mass"),
 }
+
+
+# 128 + SIGPIPE, what a shell reports for a tool stopped by a closed pipe (`vlsd replay X | head`)
+EX_BROKEN_PIPE = 141
+
+# The optional extras (pyproject's optional-dependencies): module -> extra
+EXTRAS = {"matplotlib": "plot", "asammdf": "mf4"}
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's default in its help (an option without help gets "default: X"), unless it
+    has none (None, False) or the help already says it."""
+
+    def _format_action(self, action: argparse.Action) -> str:
+        if not action.help and action.option_strings and _has_default(action):
+            action = copy.copy(action)
+            action.help = "default: %(default)s"
+        return super()._format_action(action)
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if not _has_default(action) or "default" in text:
+            return text
+        return super()._get_help_string(action)
+
+
+def _has_default(action: argparse.Action) -> bool:
+    default = action.default
+    return not (default is None or default is False or default == argparse.SUPPRESS)
+
+
+class Parser(argparse.ArgumentParser):
+    """argparse's parser with `HelpFormatter`; the subcommands' parsers are made of it too."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def require_extra(module: str, what: str) -> None:
+    """Refuse, before any work, what needs an optional extra that is not installed."""
+    if module in sys.modules:
+        present = sys.modules[module] is not None
+    else:
+        present = importlib.util.find_spec(module) is not None
+    if not present:
+        extra = EXTRAS[module]
+        raise UsageError(
+            f"{what} needs {module}, which is not installed: pip install 'vlsd[{extra}]'"
+        )
 
 
 def add_truck_option(parser: argparse.ArgumentParser) -> None:
@@ -61,12 +115,12 @@ def chosen_command(argv: list[str]) -> str:
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser, with the full options of `command` only (the others are listed by name and
     help, their modules not imported); None: every command in full."""
-    parser = argparse.ArgumentParser(
-        prog="vlsd", description="Virtual load sensor for heavy trucks (J1939)."
-    )
+    parser = Parser(prog="vlsd", description="Virtual load sensor for heavy trucks (J1939).")
     parser.add_argument("--version", action="version", version=f"vlsd {__version__}")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    parser.add_argument(
+        "--debug", action="store_true", help="debug logging; errors with their traceback"
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     sub.required = True
     for name, (module_name, help_text) in COMMANDS.items():
         if command is None or name == command:
@@ -97,12 +151,27 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    logging.getLogger("matplotlib").setLevel(logging.WARNING)  # its INFO is about fonts, axes
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe is found here, not in the interpreter's exit
+        return code
     except VlsdError as exc:
         if args.debug:
-            raise
+            traceback.print_exc()
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
+    except BrokenPipeError:
+        return _stdout_closed()
     except KeyboardInterrupt:
         return 130
+
+
+def _stdout_closed() -> int:
+    """The reader of standard output went away (`| head`): stop quietly, as a tool stopped by
+    SIGPIPE would. Standard output is pointed at /dev/null so that the interpreter's last flush
+    does not fail again at exit."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return EX_BROKEN_PIPE

@@ -7,6 +7,8 @@ the same bus and publishes its estimate, printed beside the truth as it converge
 from __future__ import annotations
 
 import argparse
+import logging
+import logging.handlers
 import sys
 from typing import TYPE_CHECKING
 
@@ -35,17 +37,27 @@ def _do_demo(args: argparse.Namespace) -> int:
 
     demo = Demo(args.mass_kg, args.seed, args.rate, args.model, args.truck)
     mass = demo.mass_kg
+    gate = demo.config.truck
     print(
         f"truck: {mass:.0f} kg (seed {demo.seed}) drives the tailored WLTC "
         f"({demo.run.duration_s():.0f} s) at {args.rate:g}x onto virtual bus {demo.channel!r}; "
-        "the daemon estimates its mass.",
+        f"the daemon estimates its mass from the driving in top gear ({gate.top_gear}th) at "
+        "60-95 km/h, and says why while it has none.",
         flush=True,
     )
-    demo.start()
-    print(f"{'truck time':>10}  {'truth':>8}  {'published':>10}  {'spread':>7}  state", flush=True)
-    for t_s, p in demo.watch():
-        print(f"{t_s:9.0f}s  {mass:6.0f}kg  {_line(p)}", flush=True)
-    final = demo.stop()
+    held = _HeldLog(enabled=not args.debug)
+    try:
+        with held:
+            demo.start()
+            print(
+                f"{'truck time':>10}  {'truth':>8}  {'published':>10}  {'spread':>7}  state",
+                flush=True,
+            )
+            for t_s, p in demo.watch():
+                print(f"{t_s:9.0f}s  {mass:6.0f}kg  {_line(p, demo.reason())}", flush=True)
+            final = demo.stop()
+    finally:
+        demo.close()
     if final is not None and final.mass_kg is not None:
         err = 100.0 * (final.mass_kg - mass) / mass
         print(
@@ -56,7 +68,34 @@ def _do_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _line(p: Published) -> str:
+def _line(p: Published, reason: str) -> str:
     m = f"{p.mass_kg:8.0f}kg" if p.mass_kg is not None else "       n/a"
     s = f"±{p.spread_kg:4.0f}kg" if p.spread_kg is not None and p.mass_kg is not None else "       "
+    if p.windows_used == 0 and reason:
+        return f"{m}  {s}  {p.state}: {reason.removeprefix('no estimate: ')}"
     return f"{m}  {s}  {p.state} ({p.windows_used} windows)"
+
+
+class _HeldLog:
+    """The daemon's log held while the table prints, then printed after it (warnings and
+    errors at once, with what was held before them)."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.logger = logging.getLogger("vlsd")
+        self.handler = logging.handlers.MemoryHandler(
+            capacity=100_000, flushLevel=logging.WARNING, flushOnClose=True
+        )
+
+    def __enter__(self) -> None:
+        if self.enabled and logging.getLogger().handlers:
+            self.handler.setTarget(logging.getLogger().handlers[0])
+            self.logger.addHandler(self.handler)
+            self.logger.propagate = False
+
+    def __exit__(self, *exc: object) -> None:
+        if self.logger.propagate is False:
+            self.logger.removeHandler(self.handler)
+            self.logger.propagate = True
+            sys.stdout.flush()
+            self.handler.close()  # prints what was held

@@ -11,6 +11,7 @@ is no estimate). Exit status 0 whether or not an estimate came.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import math
 import sys
@@ -24,7 +25,8 @@ import can
 
 from vlsd import models
 from vlsd.aggregate import Published
-from vlsd.cli import COMMANDS, add_truck_option
+from vlsd.calibration import calibration_for
+from vlsd.cli import COMMANDS, add_truck_option, require_extra
 from vlsd.errors import DataError, UsageError, check_writable
 from vlsd.logs import log_format
 from vlsd.model.file import read_metadata
@@ -45,6 +47,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", help="the log (format by suffix; .log/.txt by content)")
     p.add_argument("--model", help=f"model file (default: the packaged {models.DEFAULT})")
     add_truck_option(p)
+    p.add_argument(
+        "--calibration", metavar="FILE", help="the truck's correction (vlsd calibrate -o FILE)"
+    )
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.add_argument("--plot", metavar="FILE.png", help="plot the estimate (and the truth, if any)")
     p.add_argument(
@@ -98,20 +103,27 @@ def _do_replay(args: argparse.Namespace) -> int:
     if args.send and not args.interface:
         raise UsageError("--send: expected -i INTERFACE (and -c CHANNEL), but got none")
     if args.plot:
+        require_extra("matplotlib", "--plot")
         check_writable(args.plot)
     fmt = log_format(args.file)
+    if fmt == ".mf4":
+        require_extra("asammdf", f"log {args.file}: reading MF4")
     with ExitStack() as stack:
         model_path = _model_path(args.model)
         overrides: dict[str, Any] = {"reference_torque_nm": args.reference_torque_nm}
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source
         metadata = read_metadata(model_path)
-        check_model_profile(metadata, load_profile(args.truck), f"model {model_path}")
+        profile = load_profile(args.truck)
+        check_model_profile(metadata, profile, f"model {model_path}")
+        calibration = None
+        if args.calibration is not None:
+            calibration = calibration_for(args.calibration, model_path, profile)
         try:
             config = PipelineConfig.for_model(metadata, **overrides)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        session = Session.from_path(model_path, config)
+        session = Session.from_path(model_path, config, calibration=calibration)
         report = Replay(args.file, fmt, config)
         through = None
         if args.send:
@@ -135,19 +147,52 @@ def _do_replay(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary), file=sys.stdout)
     else:
-        _print_summary(summary)
+        _print_summary(summary, _against_truth(report))
         frames = summary["frames"]
         rate = frames / wall_s if wall_s > 0 else float("inf")
         print(f"replayed {frames} frames in {wall_s:.2f} s ({rate:,.0f} frames/s)", file=sys.stderr)
     if args.plot:
         plot(args.plot, report)
+        print(f"wrote {args.plot}", file=sys.stderr)
     return 0
 
 
-def _print_summary(report: dict[str, Any]) -> None:
+def _against_truth(report: Replay) -> str:
+    """The published estimate against the truth CSV beside the log ("" when there is none)."""
+    from vlsd.sim.output import truth_path
+
+    truth = read_truth(report.file, report.t_first_s)
+    if truth is None:
+        return ""
+    base = report.t_first_s or 0.0
+    pairs = [  # (published, true) after each window with an estimate
+        (p.mass_kg, _truth_at(truth, e.t_end_s - base))
+        for e, p in report.windows
+        if p.mass_kg is not None
+    ]
+    name = truth_path(report.file).name
+    if not pairs:
+        return f"truth ({name}): {_truth_at(truth, math.inf):.0f} kg; no estimate to compare"
+    errors = [100.0 * (mass - true) / true for mass, true in pairs]
+    final, true = pairs[-1]
+    return (
+        f"truth ({name}): {true:.0f} kg; final estimate {final - true:+.0f} kg "
+        f"({errors[-1]:+.2f} %), worst published {max(errors, key=abs):+.2f} % "
+        f"over {len(pairs)} windows"
+    )
+
+
+def _truth_at(truth: tuple[list[float], list[float]], t_s: float) -> float:
+    """The true mass at `t_s` (the last row at or before it; the first row before the first)."""
+    times, masses = truth
+    i = bisect.bisect_right(times, t_s) - 1
+    return masses[max(i, 0)]
+
+
+def _print_summary(report: dict[str, Any], against_truth: str) -> None:
     lines = [
         f"file: {report['file']} ({report['format']})",
-        f"frames: {report['frames']} (bad lines {report['bad_lines']})",
+        f"frames: {report['frames']} ({_skipped(report)})",
         f"samples through the gate: {report['samples_accepted']}",
         f"windows: {report['windows_accepted']} accepted, {report['windows_used']} used",
     ]
@@ -161,8 +206,19 @@ def _print_summary(report: dict[str, Any]) -> None:
         if ref is not None
         else "reference torque: none"
     )
+    if against_truth:
+        lines.append(against_truth)
     lines.append(report["reason"])
     print("\n".join(lines))
+
+
+def _skipped(report: dict[str, Any]) -> str:
+    """What the reader skipped: bad lines always, the other counts when there are any."""
+    counts = [("bad lines", report["bad_lines"])]
+    for key in ("bad_timestamps", "bus_errors", "read_errors"):
+        if report.get(key):
+            counts.append((key.replace("_", " "), report[key]))
+    return ", ".join(f"{name} {n}" for name, n in counts)
 
 
 def _counts(counts: dict[str, int]) -> str:

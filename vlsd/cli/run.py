@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import argparse
 import logging
+import socket
 import sys
 from dataclasses import replace
 
 from vlsd.cli import COMMANDS
-from vlsd.config import DaemonConfig, load_config, parse_config
+from vlsd.config import DaemonConfig, check_state_file, load_config, parse_config
+from vlsd.errors import ConfigError, VlsdError
+
+# What to do on a machine that is not the truck's box, in one line.
+ON_A_DEV_MACHINE = "on a development machine: -i virtual -c test --state-file none, or vlsd demo"
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -60,8 +65,27 @@ def _config(args: argparse.Namespace) -> DaemonConfig:
 
 def _do_run(args: argparse.Namespace) -> int:
     cfg = _config(args)
+    _check_this_machine(cfg)
     if not args.debug:
         logging.getLogger().setLevel(cfg.log_level.upper())
     from vlsd.daemon import Daemon  # after the configuration is known good
 
     return Daemon(cfg, out=sys.stdout if args.print_estimates else None).run()
+
+
+def _check_this_machine(cfg: DaemonConfig) -> None:
+    """The two things a box has and a development machine lacks, checked before any work: the
+    state file's folder, and SocketCAN in the kernel. Each refusal says what to do instead."""
+    try:
+        check_state_file(cfg.state_file)
+    except ConfigError as exc:
+        raise ConfigError(f"{exc}; {ON_A_DEV_MACHINE}") from None
+    if cfg.bus.interface == "socketcan":
+        try:
+            socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+        except (OSError, AttributeError) as exc:  # AttributeError: a Python without AF_CAN
+            text = getattr(exc, "strerror", None) or "no AF_CAN"
+            raise VlsdError(
+                f"cannot open socketcan bus {cfg.bus.channel!r}: this kernel has no SocketCAN "
+                f"({text}); {ON_A_DEV_MACHINE}"
+            ) from None

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
-from vlsd.cli import add_truck_option
+from vlsd.cli import add_truck_option, require_extra
 from vlsd.errors import UsageError, check_writable
 from vlsd.progress import Progress
 from vlsd.sim.drivers import Manoeuvre, training_grid
@@ -33,6 +33,14 @@ def add_bus_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-b", "--bitrate", type=int, help="bitrate in bit/s")
 
 
+SCENARIO_HELP = {
+    "cycle": "the tailored WLTC class 2 (1,606 s) at one mass",
+    "manoeuvre": "one manoeuvre of the training grid: a pedal ramp from a set speed",
+    "grid": "the paper's training grid for one mass range: 9 masses x 440 manoeuvres",
+    "fleet": "N trucks x M days of logs with their known masses (masses.csv)",
+}
+
+
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "simulate",
@@ -40,15 +48,38 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         description="Simulate a truck (--truck; default the class-2 reference truck) and write "
         "its J1939 traffic to a log "
         "(format by suffix; candump -L for .log) with FILE.truth.csv beside it, "
-        "or send it onto a bus in real time.",
+        "or send it onto a bus in real time. `vlsd simulate SCENARIO --help` for each.",
     )
-    p.add_argument("scenario", help=f"one of: {', '.join(SCENARIOS)}")
-    p.add_argument("--mass-kg", type=float, help="vehicle mass (the profile's curb mass + load)")
+    scenarios = p.add_subparsers(dest="scenario", metavar="SCENARIO")
+    scenarios.required = True
+    for name in SCENARIOS:
+        s = scenarios.add_parser(name, help=SCENARIO_HELP[name], description=SCENARIO_HELP[name])
+        s.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+        if name == "fleet":
+            _add_fleet_options(s)
+        else:
+            _add_truck_options(s, name)
+        s.set_defaults(func=_do_simulate)
+
+
+def _add_fleet_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-o", "--output", help="folder: a day's log per truck, masses.csv")
+    p.add_argument("--trucks", type=int, default=3, help="trucks in the fleet")
+    p.add_argument("--days", type=int, default=2, help="days of logs per truck")
+
+
+def _add_truck_options(p: argparse.ArgumentParser, scenario: str) -> None:
+    """The options of one truck's runs (cycle, manoeuvre, grid)."""
+    if scenario == "grid":
+        p.add_argument("-o", "--output", help="folder for the runs and their index.csv")
+    else:
+        p.add_argument(
+            "--mass-kg", type=float, help="vehicle mass (the profile's curb mass + load)"
+        )
+        p.add_argument("-o", "--output", help="log file (format by suffix)")
+        add_bus_options(p)
+        p.add_argument("--rate", type=float, default=1.0, help="bus playback speed (1 = real time)")
     add_truck_option(p)
-    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
-    p.add_argument("-o", "--output", help="log file (cycle, manoeuvre) or folder (grid)")
-    add_bus_options(p)
-    p.add_argument("--rate", type=float, default=1.0, help="bus playback speed (1 = real time)")
     p.add_argument("--background", action="store_true", help="add unrelated traffic")
     p.add_argument(
         "--gearbox",
@@ -74,24 +105,22 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "with first-order Gauss-Markov gusts of sd SIGMA m/s, time constant TAU s, default 2)",
     )
     p.add_argument("--ec1-length", type=int, default=40, help="EC1 payload size (34, 39, 40)")
-    g = p.add_argument_group("manoeuvre")
-    g.add_argument("--initial-speed-kmh", type=float, default=80.0)
-    g.add_argument("--initial-pedal-pct", type=float, default=0.0)
-    g.add_argument("--final-pedal-pct", type=float, default=100.0)
-    g.add_argument("--ramp-s", type=float, default=1.0)
-    g = p.add_argument_group("grid")
-    g.add_argument(
-        "--range-t",
-        type=int,
-        choices=(1, 2, 3, 4),
-        default=4,
-        help="mass range R_i = [curb, curb + i] t; 9 masses x 440 manoeuvres",
-    )
-    g.add_argument("--format", default="log", help="log suffix for grid runs (log, blf, ...)")
-    g = p.add_argument_group("fleet (-o FOLDER: a day's log per truck, masses.csv)")
-    g.add_argument("--trucks", type=int, default=3, help="trucks in the fleet")
-    g.add_argument("--days", type=int, default=2, help="days of logs per truck")
-    p.set_defaults(func=_do_simulate)
+    if scenario == "manoeuvre":
+        p.add_argument(
+            "--initial-speed-kmh", type=float, default=80.0, help="speed held before the ramp"
+        )
+        p.add_argument("--initial-pedal-pct", type=float, default=0.0, help="pedal before it")
+        p.add_argument("--final-pedal-pct", type=float, default=100.0, help="pedal after it")
+        p.add_argument("--ramp-s", type=float, default=1.0, help="the ramp's duration")
+    if scenario == "grid":
+        p.add_argument(
+            "--range-t",
+            type=int,
+            choices=(1, 2, 3, 4),
+            default=4,
+            help="mass range R_i = [curb, curb + i] t; 9 masses x 440 manoeuvres",
+        )
+        p.add_argument("--format", default="log", help="log suffix for grid runs (log, blf, ...)")
 
 
 def _road_and_wind(
@@ -136,9 +165,16 @@ def _spec(args: argparse.Namespace, truck: TruckProfile, mass_kg: float, seed: i
             accs=not args.no_accs,
             ec1_length=args.ec1_length,
         )
-        Truck(truck.params, mass_kg, wind_mps=wind_mps)  # validates mass and wind
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    try:
+        Truck(truck.params, mass_kg)
+    except ValueError as exc:
+        raise UsageError(f"--mass-kg: {exc}") from None
+    try:
+        Truck(truck.params, mass_kg, wind_mps=wind_mps)
+    except ValueError as exc:
+        raise UsageError(f"{'--wind' if args.wind else '--wind-mps'}: {exc}") from None
     return RunSpec(
         mass_kg=mass_kg,
         seed=seed,
@@ -157,10 +193,6 @@ def grid_masses(range_t: int, curb_mass_kg: float) -> list[float]:
 
 
 def _do_simulate(args: argparse.Namespace) -> int:
-    if args.scenario not in SCENARIOS:
-        raise UsageError(
-            f"unknown scenario: expected one of {', '.join(SCENARIOS)}, but got {args.scenario!r}"
-        )
     if args.scenario == "fleet":
         from vlsd.fleet.simulate import write_fleet
 
@@ -192,6 +224,8 @@ def _do_simulate(args: argparse.Namespace) -> int:
     if not args.output:
         raise UsageError("expected -o FILE.log or --interface/--channel for a bus")
     supported_suffix(args.output)
+    if Path(args.output.lower().removesuffix(".gz")).suffix == ".mf4":
+        require_extra("asammdf", f"writing {args.output} (MF4)")
     check_writable(args.output)
     n = write_log(args.output, run.frames(), run.truth, TRUTH_COLUMNS)
     print(f"wrote {n} frames to {args.output}", file=sys.stderr)
@@ -201,6 +235,8 @@ def _do_simulate(args: argparse.Namespace) -> int:
 def _do_grid(args: argparse.Namespace, truck: TruckProfile) -> int:
     if not args.output:
         raise UsageError("grid: expected -o FOLDER for the runs")
+    if args.format.lower().lstrip(".") == "mf4":
+        require_extra("asammdf", "--format mf4")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     check_writable(str(out / "index.csv"))
