@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from vlsd.cli import COMMANDS, add_truck_option, reference_truck_only
+from vlsd.cli import COMMANDS, add_truck_option, reference_truck_only, require_extra
 from vlsd.errors import UsageError
 
 
@@ -37,6 +37,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 
 def _do_evaluate(args: argparse.Namespace) -> int:
+    require_extra("matplotlib", "vlsd evaluate (its evaluation.png)")
     from vlsd import models as shipped
     from vlsd.evaluate import CONDITIONS, Condition, evaluate_conditions, markdown, write
     from vlsd.model.file import load_model
