@@ -11,7 +11,8 @@ The format is recognised by content, never by the name alone (gzip-compressed fi
 
 A file whose content fits none of these is read by its suffix's python-can reader, if it has
 one. The path `-` is standard input, read as it arrives (candump text only), so
-`candump -L can0 | vlsd replay -` runs live.
+`candump -L can0 | vlsd replay -` runs live; a FIFO or character device given by its path
+(`vlsd replay <(candump -L can0)`) is read the same way, once.
 
 The candump variants are parsed here (a plain split is about twice as fast as python-can's `-L`
 reader, which is the cost that bounds replay). `stats` counts what is skipped, never raised:
@@ -29,7 +30,9 @@ import gzip
 import importlib.util
 import logging
 import math
+import os
 import re
+import stat
 import sys
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -53,6 +56,7 @@ TEXT_SUFFIXES = (".log", ".txt")
 SUFFIXES = TEXT_SUFFIXES + PYTHON_CAN_SUFFIXES
 SNIFF_LINES = 200  # non-empty lines looked at to tell the text formats apart
 STDIN = "-"
+MAX_SNIFF_LINE = 4096  # characters of a stream's line looked at while sniffing
 # Frames stamped further than this from 1970 (about the year 2286) are dropped: no logger writes
 # them, and the pipeline's arithmetic on such times would be meaningless.
 MAX_ABS_TIMESTAMP_S = 1e10
@@ -71,40 +75,82 @@ _CANDUMP_DEFAULT = re.compile(
 )
 
 
-class _Stdin:
-    """Standard input, its first lines kept once sniffed, so `log_format("-")` and then
-    `read_log("-")` see every line once."""
+class _Stream:
+    """Standard input, a FIFO (`vlsd replay <(candump -L can0)`) or a character device: read
+    once, as it arrives, its first lines kept once sniffed, so `log_format` and then `read_log`
+    see every line once (such a file cannot be opened a second time from its start)."""
 
-    def __init__(self) -> None:
-        self.source: object = None  # the sys.stdin these lines came from
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.source: TextIO | None = sys.stdin if name == STDIN else None  # opened on first use
         self.head: list[str] = []
-        self.fmt: str | None = None  # None: sniffed, fits no format
+        self.sniffed = False
+        self.fmt: str | None = None  # None: fits no format
+
+    def _open(self) -> TextIO:
+        if self.source is None:
+            try:
+                # kept open from the sniff to the read; `lines` closes it at its end
+                self.source = open(self.name, encoding="utf-8", errors="replace")  # noqa: SIM115
+            except OSError as exc:
+                raise DataError(f"log {self.name}: cannot open ({exc.strerror or exc})") from None
+        return self.source
 
     def sniff(self) -> str:
-        if self.source is not sys.stdin:
-            self.source, self.head, self.fmt = sys.stdin, [], None
-            self.fmt = _sniff_text(STDIN, _peek(sys.stdin, self.head))
+        if not self.sniffed:
+            self.sniffed = True
+            source = self._open()
+            lines: Iterable[str] = source
+            if self.name != STDIN:  # a device such as /dev/zero has no line end
+                lines = iter(lambda: source.readline(MAX_SNIFF_LINE), "")
+            self.fmt = _sniff_text(self.name, _peek(lines, self.head))
         if self.fmt is None:
-            raise _unknown_text(STDIN)
+            raise _unknown_text(self.name)
         return self.fmt
 
     def lines(self) -> Iterator[str]:
         head, self.head = self.head, []
-        return chain(head, sys.stdin)
+        source = self._open()
+        try:
+            yield from chain(head, source)
+        finally:
+            if source is not sys.stdin:
+                source.close()
+                _streams.pop(self.name, None)
 
 
-_stdin = _Stdin()
+_streams: dict[str, _Stream] = {}
+
+
+def _stream(path: str) -> _Stream:
+    """The one reader of standard input or of this FIFO (a new one when stdin was replaced)."""
+    stream = _streams.get(path)
+    if stream is None or path == STDIN and stream.source is not sys.stdin:
+        stream = _streams[path] = _Stream(path)
+    return stream
+
+
+def _is_stream(path: str) -> bool:
+    """Standard input, a FIFO or a character device: what can be read only once."""
+    if path == STDIN:
+        return True
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    return stat.S_ISFIFO(mode) or stat.S_ISCHR(mode)
 
 
 def log_format(path: str | Path) -> str:
     """The reader for `path`, from its content: 'candump-l', 'candump-default', or a python-can
     suffix ('.asc', '.blf', ...)."""
-    if str(path) == STDIN:
-        fmt = _stdin.sniff()
+    if _is_stream(str(path)):
+        fmt = _stream(str(path)).sniff()
         if fmt not in ("candump-l", "candump-default"):
+            where = "standard input" if str(path) == STDIN else f"log {path}"
             raise DataError(
-                f"standard input: expected candump text (candump -L), but got {fmt} "
-                "content; give the file's path instead"
+                f"{where}: expected candump text (candump -L), but got {fmt} "
+                "content; give a regular file's path instead"
             )
         return fmt
     p = Path(path)
@@ -218,8 +264,8 @@ def read_log(path: str | Path, stats: Counter[str] | None = None) -> Iterator[ca
 def _frames(path: str, fmt: str, counts: Counter[str]) -> Iterator[can.Message]:
     if fmt in ("candump-l", "candump-default"):
         read = _read_candump_l if fmt == "candump-l" else _read_candump_default
-        if path == STDIN:
-            source: Iterable[can.Message] = read(_stdin.lines(), counts)
+        if _is_stream(path):
+            source: Iterable[can.Message] = read(_stream(path).lines(), counts)
         else:
             source = _from_text_file(Path(path), read, counts)
     else:
