@@ -40,7 +40,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("paths", nargs="+", metavar="PATH", help="a log, folder, glob or list file")
     r.add_argument("-o", "--output", required=True, metavar="OUT.parquet", help="the table")
-    r.add_argument("--workers", type=int, default=1, help="parallel tasks (1: in this process)")
+    r.add_argument(
+        "--workers", type=_workers, default=1, help="parallel tasks (1: in this process)"
+    )
     r.add_argument("--address", help="join the Ray cluster at ADDR (e.g. ray://head:10001)")
     r.add_argument("--masses", metavar="CSV", help="log,trip,truck,mass_kg,max_laden_mass_kg")
     r.add_argument(
@@ -53,6 +55,16 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--model", help="model file (default: the packaged one)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_do_replay)
+
+
+def _workers(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"expected a number of workers >= 1, but got {text!r}")
+    return n
 
 
 def _job(model: str | None) -> Any:
@@ -85,8 +97,6 @@ def _do_replay(args: argparse.Namespace) -> int:
     from vlsd.progress import Progress
 
     _require_pyarrow()
-    if args.workers < 1:
-        raise UsageError(f"--workers: expected a number >= 1, but got {args.workers}")
     if args.workers > 1 or args.address:
         import_ray()
     for path in (args.output, str(csv_path(args.output))):

@@ -122,10 +122,8 @@ def run_batch(
     if workers < 1:
         raise UsageError(f"--workers: expected a number of workers >= 1, but got {workers}")
     if workers == 1 and address is None:
-        for path in paths:
-            yield path, _guarded(task, path, job)
-        return
-    yield from _on_ray(paths, job, workers, address, task)
+        return ((path, _guarded(task, path, job)) for path in paths)
+    return _on_ray(paths, job, workers, address, task)
 
 
 def import_ray() -> Any:
