@@ -157,6 +157,10 @@ class Session:
     def current(self) -> Published:
         return self._aggregator.current()
 
+    def latest(self, name: str, t_s: float) -> float | None:
+        """A tracked signal's held value if fresh at `t_s` (e.g. `speed_mps`, `current_gear`)."""
+        return self._pipeline.latest(name, t_s)
+
     def stats(self) -> SessionStats:
         p = self._pipeline.stats()
         agg = self._aggregator

@@ -18,7 +18,6 @@ import sys
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack
-from pathlib import Path
 from typing import Any
 
 import can
@@ -31,6 +30,7 @@ from vlsd.logs import log_format
 from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import ACCEL_SOURCES, PipelineConfig
 from vlsd.replay import Replay, read_truth, replay_log, window_record
+from vlsd.replay_plot import Trace, plot
 from vlsd.session import Session, WindowEstimate
 from vlsd.truck.profile import check_model_profile, load_profile
 
@@ -117,14 +117,19 @@ def _do_replay(args: argparse.Namespace) -> int:
             raise UsageError(str(exc)) from None
         session = Session.from_path(model_path, config)
         report = Replay(args.file, fmt, config)
-        through = None
+        bus = None
         if args.send:
-            from vlsd.bus import open_bus, paced
+            from vlsd.bus import open_bus
 
             bus = stack.enter_context(open_bus(args.interface, args.channel, args.bitrate))
+        trace = Trace() if args.plot else None
 
-            def through(messages: Iterator[can.Message]) -> Iterator[can.Message]:
-                return paced(bus, messages)
+        def through(messages: Iterator[can.Message]) -> Iterator[can.Message]:
+            if bus is not None:
+                from vlsd.bus import paced
+
+                messages = paced(bus, messages)
+            return messages if trace is None else trace.follow(session, messages)
 
         start = time.perf_counter()
         out = sys.stdout
@@ -144,7 +149,7 @@ def _do_replay(args: argparse.Namespace) -> int:
         rate = frames / wall_s if wall_s > 0 else float("inf")
         print(f"replayed {frames} frames in {wall_s:.2f} s ({rate:,.0f} frames/s)", file=sys.stderr)
     if args.plot:
-        plot(args.plot, report)
+        plot(args.plot, report, trace)
         print(f"wrote {args.plot}", file=sys.stderr)
     return 0
 
@@ -215,46 +220,3 @@ def _skipped(report: dict[str, Any]) -> str:
 
 def _counts(counts: dict[str, int]) -> str:
     return ", ".join(f"{k} {v}" for k, v in sorted(counts.items(), key=lambda kv: -kv[1]))
-
-
-_REFUSED_STYLE: dict[str, Any] = {
-    "s": 8,
-    "marker": "x",
-    "color": "0.7",
-    "label": "window (refused)",
-}
-_USED_STYLE: dict[str, Any] = {"s": 10, "color": "tab:blue", "label": "window (used)"}
-
-
-def plot(path: str, report: Replay) -> None:
-    """Window estimates, the published estimate with its spread, and the truth if beside."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    records, log_path, t0 = report.windows, report.file, report.t_first_s
-    base = t0 or 0.0
-    fig, ax = plt.subplots(figsize=(10, 4.5), constrained_layout=True)
-    truth = read_truth(log_path, t0)
-    if truth is not None:
-        ax.plot(truth[0], truth[1], color="black", lw=1.2, label="true mass")
-    for want_used, style in ((False, _REFUSED_STYLE), (True, _USED_STYLE)):
-        points = [e for e, _ in records if (e.reason is None) == want_used]
-        if points:
-            ax.scatter([e.t_end_s - base for e in points], [e.mass_kg for e in points], **style)
-    t = [e.t_end_s - base for e, _ in records]
-    mass = [p.mass_kg if p.mass_kg is not None else math.nan for _, p in records]
-    spread = [p.spread_kg if p.spread_kg is not None else 0.0 for _, p in records]
-    if records:
-        ax.step(t, mass, where="post", color="tab:red", lw=1.8, label="published")
-        low = [m - s for m, s in zip(mass, spread, strict=True)]
-        high = [m + s for m, s in zip(mass, spread, strict=True)]
-        ax.fill_between(t, low, high, step="post", color="tab:red", alpha=0.2, label="spread")
-    ax.set_xlabel("time since the first frame (s)")
-    ax.set_ylabel("mass (kg)")
-    ax.set_title(f"vlsd replay: {Path(log_path).name}")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize="small")
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
