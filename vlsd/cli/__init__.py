@@ -137,6 +137,17 @@ LEAN = ("run", "demo")
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        try:
+            code = _main(argv)
+        finally:
+            sys.stdout.flush()  # a closed pipe is found here, not at the interpreter's exit
+        return code
+    except BrokenPipeError:
+        return _stdout_closed()
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     command = chosen_command(argv)
     if command in (*LEAN, "replay", "evaluate", "fleet"):
@@ -152,16 +163,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     logging.getLogger("matplotlib").setLevel(logging.WARNING)  # its INFO is about fonts, axes
     try:
-        code = int(args.func(args) or 0)
-        sys.stdout.flush()  # a closed pipe is found here, not in the interpreter's exit
-        return code
+        return int(args.func(args) or 0)
     except VlsdError as exc:
         if args.debug:
             traceback.print_exc()
         print(f"error: {exc}", file=sys.stderr)
         return exc.exit_code
-    except BrokenPipeError:
-        return _stdout_closed()
     except KeyboardInterrupt:
         return 130
 
