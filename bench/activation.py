@@ -12,10 +12,13 @@
 4. Scans the convergence rule (`min_windows` x `min_separation_s`) with that activation rule: the
    worst published error over the cycles and the latest first estimate. `--rule` fixes the
    activation rule, so the scan can be judged on seeds and masses it was not derived on.
+   `--conditions` drives every mass under each road and wind (`vlsd.evaluate.Condition`, e.g.
+   flat,hills1.5,grade+2,head5; the hills and gusts drawn from the seed as in `vlsd evaluate`).
 
     .venv/bin/python bench/activation.py [--model vlsd/models/N4.npz] [--masses 6800,8800,10800]
     .venv/bin/python bench/activation.py --seed 300 --rule 0,0.15,40 \
         --masses 7000,7400,7600,8000,8400,8600,9000,9400,9600,10000,10400
+    .venv/bin/python bench/activation.py --conditions flat,hills1.5,hills3,grade+2,grade-2,head5
 """
 
 from __future__ import annotations
@@ -30,10 +33,12 @@ from typing import cast
 import numpy as np
 
 from vlsd.aggregate import ActivationRule, AggregateConfig, Aggregator
+from vlsd.dataset import road_and_wind_spec
+from vlsd.evaluate import ROAD_SEED_OFFSET, Condition
 from vlsd.model.file import load_model
 from vlsd.models import shipped
 from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig
-from vlsd.sim.scenario import CycleRun, RunSpec
+from vlsd.sim.scenario import CycleRun
 
 PEDAL, ACCEL, SPEED = (FEATURES.index(f) for f in ("pedal_pct", "accel_mps2", "speed_mps"))
 
@@ -41,11 +46,15 @@ PEDAL, ACCEL, SPEED = (FEATURES.index(f) for f in ("pedal_pct", "accel_mps2", "s
 Windows = list[tuple[float, float, np.ndarray]]
 
 
-def cycle(job: tuple[float, int, dict[str, object]]) -> tuple[float, Windows, float, list[int]]:
+def cycle(
+    job: tuple[float, int, dict[str, object], str],
+) -> tuple[float, Windows, float, list[int]]:
     """(mass, [(t_end from cycle start, t_start, window x)], first top-gear time, gated samples
-    accepted by the end of each window)."""
-    mass, seed, cfg = job
-    spec = RunSpec(mass_kg=mass, seed=seed)
+    accepted by the end of each window), on the road and in the wind of the condition."""
+    mass, seed, cfg, condition = job
+    road_seed = seed + ROAD_SEED_OFFSET
+    road, wind = Condition(condition).specs(road_seed)
+    spec = road_and_wind_spec(mass, seed, road, wind, road_seed)
     run = CycleRun(spec)
     p = Pipeline(PipelineConfig(**cfg))  # type: ignore[arg-type]
     out = []
@@ -101,6 +110,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=100)
     ap.add_argument("--min-keep", type=float, default=0.3)
     ap.add_argument("--json", default="out/bench-activation.json")
+    ap.add_argument("--conditions", default="flat", help="roads and winds, comma-separated")
     ap.add_argument(
         "--rule",
         help="PEDAL,ACCEL,RELEASE: judge this activation rule (e.g. the shipped 0,0.15,40 on "
@@ -110,12 +120,21 @@ def main() -> None:
     model = load_model(args.model)
     cfg = PipelineConfig.for_model(model.metadata)
     masses = [float(m) for m in args.masses.split(",")]
-    jobs = [(m, args.seed + k, cfg.to_dict()) for k, m in enumerate(masses)]
+    conditions = args.conditions.split(",")
+    jobs = [
+        (m, args.seed + k + 1000 * j, cfg.to_dict(), c)
+        for j, c in enumerate(conditions)
+        for k, m in enumerate(masses)
+    ]
     with get_context("fork").Pool(2) as pool:
         cycles = pool.map(cycle, jobs)
-    estimates = [model.predict(np.stack([x for *_t, x in c[1]])) for c in cycles]
+    estimates = [
+        model.predict(np.stack([x for *_t, x in c[1]])) if c[1] else np.zeros(0) for c in cycles
+    ]
     rows = []
     for (mass, windows, _first, _gated), est in zip(cycles, estimates, strict=True):
+        if not windows:
+            continue
         for (t_end, _t0, x), e in zip(windows, est, strict=True):
             rows.append((mass, t_end, 100 * (e - mass) / mass, *features(x)))
     r = np.array(rows)
@@ -156,8 +175,8 @@ def main() -> None:
                           best["max_pedal_release_pct"])  # fmt: skip
     rate_hz = cfg.sample_rate_hz
     cycle_results = [
-        replay_cycle(c, e, AggregateConfig(activation=rule), rate_hz)
-        for c, e in zip(cycles, estimates, strict=True)
+        {"condition": job[3], **replay_cycle(c, e, AggregateConfig(activation=rule), rate_hz)}
+        for c, e, job in zip(cycles, estimates, jobs, strict=True)
     ]
     for row in cycle_results:
         print(row)
@@ -171,6 +190,7 @@ def main() -> None:
             "min_windows": min_windows, "min_separation_s": share * cfg.window_s,
             "worst_after_convergence_pct": max(r["worst_after_convergence_pct"] for r in res),
             "latest_first_estimate_gated_s": max(r["first_estimate_gated_s"] or 1e9 for r in res),
+            "cycles_never_published": sum(r["first_estimate_s"] is None for r in res),
         })  # fmt: skip
         print("convergence rule:", convergence[-1])
     out = {"model": args.model, "windows": len(r), "chosen": best, "cycles": cycle_results,

@@ -396,11 +396,13 @@ def evaluate_conditions(
     rls: bool = True,
     workers: int | None = None,
     progress: bool | None = None,
+    published: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """The protocol under each condition: T1-T6 tables of the models (grouped by the pipeline
     each was trained behind) and, with `rls`, of the RLS baselines, and the published estimate
-    of every model. The top-level `table`, `estimates` and `gate` are the flat road's (or the
-    first condition's), as before conditions existed; `conditions` holds them all."""
+    of the models named in `published` (default: all). The top-level `table`, `estimates` and
+    `gate` are the flat road's (or the first condition's), as before conditions existed;
+    `conditions` holds them all."""
     conditions = [Condition(c) for c in CONDITIONS] if conditions is None else conditions
     if not conditions:
         raise ValueError("Expected at least one condition, but got none.")
@@ -416,7 +418,8 @@ def evaluate_conditions(
         configs[ACCEL_KEY] = PipelineConfig(**{**first.to_dict(), "accel_source": "vdc2"})
     per_condition: dict[str, Any] = {}
     for cond in conditions:
-        cycles = condition_set(configs, cond, masses, seed, models, workers, progress)
+        publishing = {n: models[n] for n in (models if published is None else published)}
+        cycles = condition_set(configs, cond, masses, seed, publishing, workers, progress)
         part_all: dict[str, dict[str, Any]] = {"table": {}, "estimates": {}, "gate": {}}
         for key, names in by_config.items():
             part = evaluate(
@@ -432,7 +435,7 @@ def evaluate_conditions(
             "road": road if not road.startswith("hills") else _hills_text(road),
             "wind": wind,
             **part_all,
-            "published": published_summary(cycles, models),
+            "published": published_summary(cycles, publishing),
         }
     top = per_condition.get("flat") or next(iter(per_condition.values()))
     return {
@@ -581,7 +584,7 @@ def plot_conditions(result: Mapping[str, Any], path: str | Path) -> None:
             row = conditions[c]["table"][name]
             vals = [row[t]["max_abs_error_pct"] for t in ("T1", "T2", "T3")]
             t13.append(np.nan if None in vals else max(vals))
-            p = conditions[c]["published"][name]["worst_pct"]
+            p = conditions[c]["published"].get(name, {}).get("worst_pct")
             pub.append(np.nan if p is None else p)
         ax.bar(x - 0.2, t13, 0.4, label="T1-T3 worst")
         ax.bar(x + 0.2, pub, 0.4, label="published worst")

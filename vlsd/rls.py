@@ -4,6 +4,7 @@ The method follows Vahidi, Stefanopoulou and Peng (2005), "Recursive least squar
 forgetting for online estimation of vehicle mass and road grade", Vehicle System Dynamics 43(1),
 restricted to the mass on a flat road (the seed paper's setting), and is fed the same gated
 windows as the LSTM (rows in `FEATURES` order, `PipelineConfig.sample_rate_hz`).
+`RlsMassGradeEstimator` (end of the module) is the paper's full method: mass and grade together.
 
 Model (the seed paper's eqs (1)-(5), flat road, no brake, clutch closed in `gear`)::
 

@@ -27,6 +27,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None)
     add_truck_option(p)
     p.add_argument(
+        "--published",
+        default=None,
+        help="comma-separated model names (file stems) whose published estimate is simulated "
+        "through the daemon's session (default: every model)",
+    )
+    p.add_argument(
         "--conditions",
         default=None,
         help="comma-separated roads and winds: flat, hillsA (rolling hills, amplitude A %%), "
@@ -60,10 +66,22 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         raise UsageError(f"--conditions: {exc}") from None
     if not conditions:
         raise UsageError(f"--conditions: expected at least one, but got {args.conditions!r}")
+    published = list(models) if args.published is None else args.published.split(",")
+    unknown = [n for n in published if n not in models]
+    if unknown:
+        raise UsageError(
+            f"--published: expected names among {', '.join(models)}, but got {unknown}"
+        )
     curb = REFERENCE_TRUCK.curb_mass_kg
     masses = [curb + k * args.mass_step_kg for k in range(int(4000 / args.mass_step_kg) + 1)]
     result = evaluate_conditions(
-        models, conditions, masses, seed=args.seed, rls=not args.no_rls, workers=args.workers
+        models,
+        conditions,
+        masses,
+        seed=args.seed,
+        rls=not args.no_rls,
+        workers=args.workers,
+        published=published,
     )
     paths_out = write(result, args.output)
     print(markdown(result))
