@@ -57,6 +57,14 @@ truck:
   # group name -> source address. Groups: EEC1, EEC2, CCVS1, ETC1, ETC2, VDC2, ACCS.
   sources: {}
   #   CCVS1: 0
+  # The truck's correction, fitted by `vlsd calibrate -o FILE` on its own trips of known mass
+  # (README, Calibration); null: none. Refused if fitted for another model or truck profile.
+  calibration: null
+  # true: told the truck is empty by a file named `empty` beside truck.calibration (e.g.
+  # `touch /var/lib/vlsd/empty` while it is unloaded), fit the engine torque gain on the first
+  # trip after the next loading stop at curb_mass_kg, write truck.calibration (its folder must
+  # be writable: /var/lib/vlsd/truck.cal.yaml) and remove the marker.
+  calibrate_when_empty: false
 
 # Model file; null: the one packaged with vlsd (vlsd/models/N4.npz).
 model: null

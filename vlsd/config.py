@@ -68,6 +68,8 @@ class TruckConfig:
     reference_torque_nm: float | None = None  # fallback until EC1 arrives
     curb_mass_kg: float = 6800.0
     sources: dict[str, int] = field(default_factory=dict)  # group -> only this SA
+    calibration: str | None = None  # the truck's correction (vlsd calibrate -o FILE)
+    calibrate_when_empty: bool = False  # fit it on the first empty trip after a marked stop
 
 
 @dataclass(frozen=True)
@@ -299,8 +301,11 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
         ),
         curb_mass_kg=t.real("curb_mass_kg", d_t.curb_mass_kg, 0.0, 642550.0, lo_open=True),
         sources=_sources(t.section("sources")),
+        calibration=t.string("calibration", None, optional=True),
+        calibrate_when_empty=t.boolean("calibrate_when_empty", False),
     )
     t.done()
+    _check_calibration(truck)
 
     model = top.string("model", None, optional=True)
     broadcast_period_s = top.real("broadcast_period_s", 1.0, 0.1, 60.0)
@@ -334,6 +339,38 @@ def _profile_defaults(spec: str) -> TruckConfig:
         text = str(exc).removeprefix("truck profile: ")
         raise ConfigError(f"config: truck.profile: {text}") from None
     return TruckConfig(profile=spec, top_gear=params.top_gear, curb_mass_kg=params.curb_mass_kg)
+
+
+def _check_calibration(truck: TruckConfig) -> None:
+    """truck.calibration read and checked now (against the model when the daemon loads it); it
+    may be missing only where the daemon is to write it (truck.calibrate_when_empty)."""
+    path = truck.calibration
+    if path is None:
+        if truck.calibrate_when_empty:
+            raise ConfigError(
+                "config: truck.calibrate_when_empty: expected truck.calibration, the file to "
+                "write the fit to, but got none"
+            )
+        return
+    from vlsd.calibration import load_calibration
+
+    if Path(path).exists():
+        try:
+            load_calibration(path)
+        except ConfigError as exc:
+            raise ConfigError(f"config: truck.calibration: {exc}") from None
+        return
+    if not truck.calibrate_when_empty:
+        raise ConfigError(
+            f"config: truck.calibration: expected a calibration file (vlsd calibrate -o FILE), "
+            f"but got {path!r} (no such file)"
+        )
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(
+            f"config: truck.calibration: expected a file in a writable folder (the daemon "
+            f"writes it), but got {path!r}"
+        )
 
 
 def _aggregation(sec: _Section) -> AggregateConfig | None:

@@ -24,6 +24,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
 
@@ -31,6 +32,7 @@ import can
 
 from vlsd.aggregate import Published
 from vlsd.bus import open_bus
+from vlsd.calibration import EmptyTripWatch, calibration_for, file_digest
 from vlsd.config import DaemonConfig, check_state_file
 from vlsd.errors import ConfigError, VlsdError
 from vlsd.j1939.codec import Codec
@@ -151,6 +153,7 @@ class Daemon:
         self._send_failing_since: float | None = None
         self._torque_checked = False
         self._status_stats: SessionStats | None = None  # at the last status frame
+        self._empty_watch: EmptyTripWatch | None = None  # truck.calibrate_when_empty
         self._rejection = REJECTION_NOT_AVAILABLE
         self.start_s = clock()
         self.ready_s: float | None = None
@@ -187,7 +190,20 @@ class Daemon:
         pipeline_config = cfg.pipeline_config()
         check_model_profile(model.metadata, self.truck, f"model {path}")
         _check_truck_settings(cfg, model.metadata.get("gate"), path.name)
-        session = Session(model, pipeline_config, cfg.aggregate_config(), held)
+        calibration = None
+        if cfg.truck.calibration is not None and Path(cfg.truck.calibration).exists():
+            calibration = calibration_for(cfg.truck.calibration, path, self.truck)
+            log.info("calibration %s: %s", cfg.truck.calibration, calibration.values())
+        session = Session(model, pipeline_config, cfg.aggregate_config(), held, calibration)
+        if cfg.truck.calibrate_when_empty and cfg.truck.calibration is not None:
+            self._empty_watch = EmptyTripWatch(
+                cfg.truck.calibration,
+                cfg.truck.curb_mass_kg,
+                {"name": path.name, "digest": file_digest(path)},
+                self.truck.metadata(),
+                cfg.aggregate_config().min_separation_s,
+            )
+            self._empty_watch.install(session)
         log.info(
             "model %s: %d parameters, %s Hz, %d-sample windows",
             path,
@@ -296,7 +312,10 @@ class Daemon:
         try:
             if msg.is_extended_id and not msg.is_error_frame and not msg.is_remote_frame:
                 tx = node.on_frame(now, msg.arbitration_id, bytes(msg.data))
-            published = [p for _, p in session.feed(msg)]
+            records = session.feed(msg)
+            published = [p for _, p in records]
+            if records and self._empty_watch is not None:
+                self._empty_watch.after_windows(session, records)
         except Exception:  # a bug on odd data must not take the sensor down: count it
             self.stats.frame_exceptions += 1
             n = self.stats.frame_exceptions

@@ -16,6 +16,7 @@ from typing import Any
 import can
 
 from vlsd.aggregate import AggregateConfig, Aggregator, Published
+from vlsd.calibration import Calibration
 from vlsd.errors import DataError
 from vlsd.model import LstmModel, load_model
 from vlsd.pipeline import Pipeline, PipelineConfig
@@ -94,10 +95,12 @@ class Session:
         pipeline_config: PipelineConfig | None = None,
         aggregate_config: AggregateConfig | None = None,
         held_mass_kg: float | None = None,
+        calibration: Calibration | None = None,
     ) -> None:
         config = pipeline_config or PipelineConfig()
         check_model(model, config.spec())  # again after from_path: cheap, and Session(model) too
         self.model = model
+        self.calibration = calibration  # the truck's correction (vlsd.calibration), if any
         self.config = config
         self._pipeline = Pipeline(config)
         self._aggregator = Aggregator(aggregate_config or AggregateConfig(), held_mass_kg)
@@ -113,12 +116,13 @@ class Session:
         pipeline_config: PipelineConfig | None = None,
         aggregate_config: AggregateConfig | None = None,
         held_mass_kg: float | None = None,
+        calibration: Calibration | None = None,
     ) -> Session:
         """Load the model file, refusing it if it does not fit the pipeline."""
         config = pipeline_config or PipelineConfig()
         model = load_model(str(path))
         check_model(model, config.spec(), f"model {path}")
-        return cls(model, config, aggregate_config, held_mass_kg)
+        return cls(model, config, aggregate_config, held_mass_kg, calibration)
 
     def feed(self, msg: can.Message) -> list[tuple[WindowEstimate, Published]]:
         """One message; per window the pipeline completed with it (usually none), that window's
@@ -135,7 +139,10 @@ class Session:
         agg = self._aggregator
         for window in windows:
             try:
-                mass_kg = self.model.predict_one(window.x)
+                if self.calibration is None:
+                    mass_kg = self.model.predict_one(window.x)
+                else:
+                    mass_kg = self.calibration.estimate(self.model, window.x)
             except ValueError:  # non-finite features: the aggregator refuses it as invalid
                 mass_kg = float("nan")
             used = agg.add_window(window.t_end_s, mass_kg, window.x)

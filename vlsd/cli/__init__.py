@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("evaluate", "judge models on the tailored WLTC test cycle (T1-T6, 21 masses)"),
     "demo": ("demo", "simulated truck + daemon on a virtual bus, estimate beside the truth"),
     "fleet": ("fleet", "replay a fleet's logs into one table of trips (Parquet, CSV; Ray)"),
+    "calibrate": ("calibrate", "fit a truck's correction on its own trips of known mass"),
 }
 
 

@@ -24,6 +24,7 @@ import can
 
 from vlsd import models
 from vlsd.aggregate import Published
+from vlsd.calibration import calibration_for
 from vlsd.cli import COMMANDS, add_truck_option, require_extra
 from vlsd.errors import DataError, UsageError, check_writable
 from vlsd.logs import log_format
@@ -46,6 +47,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", help="the log (format by suffix; .log/.txt by content)")
     p.add_argument("--model", help=f"model file (default: the packaged {models.DEFAULT})")
     add_truck_option(p)
+    p.add_argument(
+        "--calibration", metavar="FILE", help="the truck's correction (vlsd calibrate -o FILE)"
+    )
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.add_argument("--plot", metavar="FILE.png", help="plot the estimate (and the truth, if any)")
     p.add_argument(
@@ -110,12 +114,16 @@ def _do_replay(args: argparse.Namespace) -> int:
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source
         metadata = read_metadata(model_path)
-        check_model_profile(metadata, load_profile(args.truck), f"model {model_path}")
+        profile = load_profile(args.truck)
+        check_model_profile(metadata, profile, f"model {model_path}")
+        calibration = None
+        if args.calibration is not None:
+            calibration = calibration_for(args.calibration, model_path, profile)
         try:
             config = PipelineConfig.for_model(metadata, **overrides)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        session = Session.from_path(model_path, config)
+        session = Session.from_path(model_path, config, calibration=calibration)
         report = Replay(args.file, fmt, config)
         bus = None
         if args.send:
