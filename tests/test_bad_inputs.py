@@ -9,8 +9,10 @@ import json
 import os
 import pickle
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,7 +23,7 @@ import pytest
 from numpy.lib import format as npy_format
 
 from vlsd.config import MAX_CONFIG_BYTES
-from vlsd.errors import EX_CONFIG, EX_DATAERR
+from vlsd.errors import EX_CONFIG, EX_DATAERR, EX_USAGE
 from vlsd.model.file import MAX_MODEL_BYTES
 
 N_FRAMES = 50
@@ -114,6 +116,10 @@ class Case:
     daemon: bool = False  # `vlsd run`: stopped by SIGTERM once its start-up is logged
     set_aside: str | None = None  # the state file moved to <name>.bad, bytes kept
     absent: str | None = None  # must not be in standard error
+    blocked: tuple[str, ...] = ()  # modules made unimportable (an extra not installed)
+    not_created: tuple[str, ...] = ()  # outputs that must not exist afterwards
+    counts: tuple[tuple[str, int], ...] = ()  # replay --json: more of the summary's counts
+    in_stdout: bool = False  # the key words are in standard output (a text report)
 
 
 GOOD_LOG = files(**{"x.log": candump_lines()})
@@ -139,6 +145,45 @@ def state_case(name: str, content: bytes) -> Case:
         daemon=True,
         set_aside="state.json",
     )
+
+
+def fifo_of(content: str) -> Setup:
+    """A FIFO `x.fifo` that a thread fills with `content` once the command opens it."""
+
+    def setup(tmp: Path) -> None:
+        path = tmp / "x.fifo"
+        os.mkfifo(path)
+
+        def fill() -> None:
+            with open(path, "w") as f:
+                f.write(content)
+
+        threading.Thread(target=fill, daemon=True).start()
+
+    return setup
+
+
+def without_socketcan() -> bool:
+    try:
+        socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW).close()
+    except (OSError, AttributeError):
+        return True
+    return False
+
+
+def state_folder_missing(tmp: Path) -> None:
+    (tmp / "vlsd.yaml").write_text(f"state_file: {tmp}/var/lib/vlsd/state.json\n")
+
+
+EXTRA_WORDS = {"matplotlib": "pip install 'vlsd[plot]'", "asammdf": "pip install 'vlsd[mf4]'"}
+
+
+def extra_case(name: str, module: str, argv: tuple[str, ...], setup: Setup, *outs: str) -> Case:
+    """An optional extra not installed: refused before any work, nothing written."""
+    return Case(
+        name, argv, setup, EX_USAGE, (f"needs {module}", EXTRA_WORDS[module]), blocked=(module,),
+        not_created=outs,
+    )  # fmt: skip
 
 
 def config_case(name: str, setup: Setup, *words: str) -> Case:
@@ -225,6 +270,7 @@ CASES = [
             (),
             ("x.log",),
             frames=N_FRAMES - 1,
+            counts=(("bad_timestamps", 1),),
         )
         for stamp in ("nan", "inf", "1e400", "1e300")
     ),
@@ -236,6 +282,91 @@ CASES = [
         (),
         frames=10,
         absent="TRCReader",
+        counts=(("bus_errors", 10),),
+    ),
+    Case(
+        "log-trc-bus-errors-in-the-text-summary",
+        ("replay", "{tmp}/x.trc"),
+        files(**{"x.trc": trc_with_bus_errors()}),
+        0,
+        ("frames: 10 (bad lines 0, bus errors 10)",),
+        absent="TRCReader",
+        in_stdout=True,
+    ),
+    Case(
+        "log-is-a-fifo",
+        ("replay", "--json", "{tmp}/x.fifo"),
+        fifo_of(candump_lines()),
+        0,
+        (),
+        frames=N_FRAMES,
+    ),
+    # optional extras, checked before any work
+    extra_case(
+        "plot-without-matplotlib",
+        "matplotlib",
+        ("replay", "--plot", "{tmp}/x.png", "{tmp}/x.log"),
+        GOOD_LOG,
+        "x.png",
+    ),
+    extra_case(
+        "evaluate-without-matplotlib",
+        "matplotlib",
+        ("evaluate", "-o", "{tmp}/evaluation"),
+        files(),
+        "evaluation",
+    ),
+    extra_case(
+        "simulate-mf4-without-asammdf",
+        "asammdf",
+        ("simulate", "manoeuvre", "--mass-kg", "9000", "-o", "{tmp}/x.mf4"),
+        files(),
+        "x.mf4",
+        "x.truth.csv",
+    ),
+    extra_case(
+        "replay-mf4-without-asammdf",
+        "asammdf",
+        ("replay", "{tmp}/x.mf4"),
+        files(**{"x.mf4": b"MDF     4.10    " + bytes(48)}),
+    ),
+    # flags named in their messages; nothing created by a refused command
+    Case(
+        "simulate-negative-mass",
+        ("simulate", "cycle", "--mass-kg", "-5", "-o", "{tmp}/x.log"),
+        files(),
+        EX_USAGE,
+        ("--mass-kg: Expected a mass between",),
+        not_created=("x.log", "x.truth.csv"),
+    ),
+    Case(
+        "demo-negative-mass",
+        ("demo", "--mass-kg", "-5"),
+        files(),
+        EX_USAGE,
+        ("--mass-kg: Expected a mass between",),
+    ),
+    # vlsd run on a development machine: what to do instead, in the one line
+    Case(
+        "run-state-folder-missing",
+        ("run", "--config", "{tmp}/vlsd.yaml"),
+        state_folder_missing,
+        EX_CONFIG,
+        ("does not exist", "--state-file none", "-i virtual", "vlsd demo"),
+        not_created=("var",),
+    ),
+    *(
+        [
+            Case(
+                "run-without-socketcan",
+                ("run", "-i", "socketcan", "-c", "can0", "--state-file", "none"),
+                files(),
+                1,
+                ("no SocketCAN", "-i virtual", "vlsd demo"),
+            )
+        ]
+        if without_socketcan()
+        else []
     ),
     # state files: set aside, never fatal
     state_case("state-400-digits", long_mass()),
@@ -268,14 +399,32 @@ CASES = [
 ]
 
 
-def vlsd(argv: list[str], cwd: Path, stdin: str | None) -> subprocess.CompletedProcess[str]:
+# `python -m vlsd` with some modules made unimportable, as when an extra is not installed
+BLOCKED_RUN = """
+import sys
+for name in sys.argv[1].split(","):
+    sys.modules[name] = None
+from vlsd.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def vlsd(
+    argv: list[str], cwd: Path, stdin: str | None, blocked: tuple[str, ...] = ()
+) -> subprocess.CompletedProcess[str]:
+    """The command in a fresh process whose temporary files go to `cwd` (so that what it leaves
+    there is seen)."""
+    cmd = [sys.executable, "-c", BLOCKED_RUN, ",".join(blocked)] if blocked else [
+        sys.executable, "-m", "vlsd"
+    ]  # fmt: skip
     return subprocess.run(
-        [sys.executable, "-m", "vlsd", *argv],
+        [*cmd, *argv],
         cwd=cwd,
         input=stdin if stdin is not None else "",
         capture_output=True,
         text=True,
         timeout=300,
+        env={**os.environ, "TMPDIR": str(cwd)},
     )
 
 
@@ -316,18 +465,23 @@ def test_bad_input(tmp_path: Path, case: Case) -> None:
         code, err = daemon(argv, tmp_path)
         stdout = ""
     else:
-        done = vlsd(argv, tmp_path, case.stdin)
+        done = vlsd(argv, tmp_path, case.stdin, case.blocked)
         code, err, stdout = done.returncode, done.stderr, done.stdout
     assert "Traceback" not in err, err
     assert code == case.code, err
     for word in case.words:
-        assert word in err, err
+        assert word in (stdout if case.in_stdout else err), err
     if case.code != 0:
         lines = [line for line in err.splitlines() if line.startswith("error:")]
         assert len(lines) == 1, err
         assert "allow_pickle" not in err
     if case.frames is not None:
         assert summary(stdout)["frames"] == case.frames
+    for key, n in case.counts:
+        assert summary(stdout)[key] == n, key
+    for name in case.not_created:
+        assert not (tmp_path / name).exists(), name
+    assert not list(tmp_path.glob("vlsd-demo-*"))  # the demo's state folder, removed
     if case.absent is not None:
         assert case.absent not in err, err
     for name, data in before.items():
