@@ -17,10 +17,39 @@ frame by frame. Rules, from SAE J1939-81 (network management) and SAE J1939-21 (
   request was global). A Request addressed to us for a group we do not send gets a NACK
   (Acknowledgement, PGN 59392, control byte 1), sent to global with the requester's address in
   byte 5 and the requested PGN in bytes 6-8; global requests for such groups are ignored.
-- Nothing else: the registered groups (vlsd: CVW, VLSD_STATUS) at their periods, once the address is
-  claimed. Transmission is bounded by a token bucket over all frames and by answering each
-  (PGN, requester) at most once per `request_interval_s`; frames that must wait are queued, one
-  per destination slot (a newer frame for the same slot replaces the older one).
+- Nothing else: the registered groups (vlsd: CVW, VLSD_STATUS, DM1) at their periods, once the
+  address is claimed. A group longer than 8 bytes goes out by BAM (vlsd.j1939.tp), one at a time.
+
+Abuse must not silence the periodic groups, so traffic has three budgets of its own:
+- Periodic groups go at their periods and take no tokens: what a Request flood costs is paid by
+  the answers alone.
+- Answers (requested groups, NACKs, Connection Aborts) share a token bucket (`max_frames_per_s`,
+  `burst_frames`) and a queue of at most MAX_QUEUE slots, one per destination slot (a newer
+  frame for a slot replaces the older one); each (PGN, requester) is answered at most once per
+  `request_interval_s`. What does not fit is dropped and counted (`tx_queue_full`), and an
+  answer still queued after ANSWER_MAX_AGE_S is dropped too (`answers_late`): the requester has
+  stopped waiting (J1939-21: a requester times out after 1.25 s, T3).
+- Address claims: a contest we win is answered with our claim at most once per
+  CLAIM_DEFENCE_INTERVAL_S (every higher-NAME claim in between is counted, `claims_deferred`, and
+  answered by that one frame). 200 ms is the J1939-21 response time and is shorter than the
+  250 ms a contender waits before it takes an uncontested address as its own (J1939-81), so every
+  contender still sees our answer in time. A contest does not restart our own 250 ms wait.
+
+J1939-81 says nothing may be sent before a successful claim: the 250 ms wait starts when the
+claim frame has gone out. The caller reports a frame the bus refused with `not_sent`; a refused
+claim is sent again every CLAIM_RESEND_S until one goes out.
+
+Cannot Claim is not for ever: CLAIM_RETRY_S after it (doubling on each failure up to
+CLAIM_RETRY_MAX_S, plus the 0..153 ms pseudo-random delay J1939-81 asks of a node before it
+claims after a Cannot Claim) the node forgets the claims it heard and claims its preferred
+address again. After spoofed claims stop, it has an address again within CLAIM_RETRY_MAX_S plus
+one claim wait.
+
+Transport protocol: the node takes part in no connection-mode session (RTS/CTS). An RTS
+addressed to us is answered with a Connection Abort (TP.CM control 255) with reason 1, "already
+in one or more connection-managed sessions and cannot support another" (J1939-21, Connection
+Abort reasons): we support none, so any RTS is one session too many; the sender stops at once
+instead of waiting for its T2 timeout (1.25 s).
 
 The node is generic: what the groups carry is the caller's (vlsd's payloads: vlsd.publish).
 """
@@ -38,18 +67,33 @@ from vlsd.j1939.ids import (
     PGN_ACK,
     PGN_ADDRESS_CLAIMED,
     PGN_REQUEST,
+    PGN_TP_CM,
     build_id,
     is_pdu1,
     parse_id,
 )
 from vlsd.j1939.name import Name
+from vlsd.j1939.tp import (
+    ABORT_NO_MORE_SESSIONS,
+    CONTROL_RTS,
+    MAX_PGN,
+    bam_frames,
+    connection_abort,
+)
 
 CLAIM_WAIT_S = 0.25  # J1939-81: the address is ours 250 ms after an uncontested claim
 CANNOT_CLAIM_MAX_DELAY_S = 0.153  # J1939-81: pseudo-random delay before a Cannot Claim answer
 ARBITRARY_RANGE = range(128, 248)  # J1939-81 self-configurable addresses 128..247
+CLAIM_DEFENCE_INTERVAL_S = 0.2  # at most one answering claim per 200 ms (J1939-21 response time)
+CLAIM_RESEND_S = 0.25  # a claim the bus refused is sent again this often
+CLAIM_RETRY_S = 2.0  # first new attempt after Cannot Claim; doubles on each failure...
+CLAIM_RETRY_MAX_S = 32.0  # ...up to this
+ANSWER_MAX_AGE_S = 1.25  # J1939-21 T3: a requester stops waiting for an answer after 1.25 s
+BAM_PACKET_GAP_S = 0.05  # J1939-21: 50-200 ms between the packets of a BAM
 ACK_CONTROL_NACK = 1
 PRIORITY_CLAIM = 6
 PRIORITY_ACK = 6
+PRIORITY_TP = 7
 MAX_QUEUE = 64
 
 IDLE = "idle"
@@ -59,8 +103,12 @@ CANNOT_CLAIM = "cannot_claim"
 
 COUNTER_NAMES = (
     "sent",
+    "periodic_sent",  # periodic group frames (BAM packets included)
     "claims_sent",
+    "claims_not_sent",  # claim frames the bus refused: sent again, the address not taken
+    "claims_deferred",  # contests won while an answering claim was already due
     "cannot_claims_sent",
+    "claim_retries",  # new attempts after Cannot Claim
     "contests_won",
     "contests_lost",
     "requests",
@@ -72,7 +120,10 @@ COUNTER_NAMES = (
     "short_requests",
     "short_claims",
     "own_name_seen",  # a claim carrying our NAME: our own echo, or a clone on the bus
-    "tx_queue_full",
+    "tx_queue_full",  # answers dropped: the answer queue was full
+    "answers_late",  # answers dropped: queued for longer than ANSWER_MAX_AGE_S
+    "tp_rts_aborted",  # RTS addressed to us, answered with a Connection Abort
+    "bam_busy",  # a long periodic group skipped: our previous BAM was still going out
     "dropped_silent",  # frames not sent because we cannot claim an address
 )
 
@@ -86,7 +137,7 @@ class Tx(NamedTuple):
 class NodeConfig:
     name: Name
     preferred_address: int = 128
-    max_frames_per_s: float = 20.0  # token bucket rate, all frames together
+    max_frames_per_s: float = 20.0  # answers' token bucket rate (periodic groups take none)
     burst_frames: int = 5  # token bucket depth
     request_interval_s: float = 0.1  # one answer per (PGN, requester) per this interval
 
@@ -118,14 +169,15 @@ class _Group:
         self.next_due_s = math.inf
 
 
-# Queue slots: ("claim",), ("cannot_claim",), ("group", pgn, da), ("nack", requester, pgn).
+# Answer slots: ("group", pgn, da), ("nack", requester, pgn), ("abort", requester, pgn).
 _Slot = tuple[object, ...]
 
 
 class Node:
     """One controller application on the bus: claims an address, answers requests, sends the
     groups registered with `add_group` at their periods. Feed it every received frame
-    (`on_frame`) and call `poll` at `next_due_s()` at the latest; send what they return."""
+    (`on_frame`) and call `poll` at `next_due_s()` at the latest; send what they return, and
+    report any frame the bus refused with `not_sent`."""
 
     def __init__(self, config: NodeConfig) -> None:
         self.config = config
@@ -136,9 +188,14 @@ class Node:
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         self.others: dict[int, int] = {}  # address -> NAME claimed there by other nodes
         self._groups: dict[int, _Group] = {}
-        self._claim_deadline_s = math.inf
-        self._queue: dict[_Slot, None] = {}  # insertion-ordered set of slots
-        self._delayed: list[tuple[float, _Slot]] = []
+        self._claim_deadline_s = math.inf  # inf while CLAIMING: our claim has not gone out yet
+        self._claim_due_s = math.inf  # when our next claim frame goes
+        self._claim_last_s = -math.inf  # when our last claim frame went
+        self._cannot_claim_due_s = math.inf
+        self._retry_s = math.inf  # next attempt after Cannot Claim
+        self._failures = 0  # Cannot Claims since the last address we held
+        self._queue: dict[_Slot, float] = {}  # answers waiting, insertion-ordered: slot -> since
+        self._bam: list[tuple[float, Tx]] = []  # packets of the BAM going out
         self._answered: dict[tuple[int, int], float] = {}
         self._tokens = float(config.burst_frames)
         self._tokens_t_s: float | None = None
@@ -170,52 +227,70 @@ class Node:
     # -- inputs
     def start(self, t_s: float) -> list[Tx]:
         """Begin: claim the preferred address. Nothing is sent before this."""
-        if self.state != IDLE:
-            return self._flush(t_s)
-        self._claim(t_s, self.config.preferred_address)
-        return self._flush(t_s)
+        if self.state == IDLE:
+            self._claim(t_s, self.config.preferred_address)
+        return self.poll(t_s)
 
     def on_frame(self, t_s: float, can_id: int, data: bytes) -> list[Tx]:
         """Take one received 29-bit frame; returns frames to send now."""
         pf = (can_id >> 16) & 0xFF
-        if pf == PGN_REQUEST >> 8 or pf == PGN_ADDRESS_CLAIMED >> 8:
+        if pf == PGN_REQUEST >> 8:
             ident = parse_id(can_id)
-            if ident.pgn == PGN_REQUEST:
-                self._on_request(t_s, ident.sa, ident.da, data)
-            elif ident.pgn == PGN_ADDRESS_CLAIMED:
-                self._on_claim(t_s, ident.sa, data)
+            self._on_request(t_s, ident.sa, ident.da, data)
+        elif pf == PGN_ADDRESS_CLAIMED >> 8:
+            self._on_claim(t_s, can_id & 0xFF, data)
+        elif pf == PGN_TP_CM >> 8:
+            self._on_tp_cm(t_s, can_id, data)
         return self.poll(t_s)
 
+    def not_sent(self, t_s: float, tx: Tx) -> None:
+        """The bus refused `tx`. A refused claim is not a claim: the 250 ms wait starts again
+        once a claim has gone out (sent again every CLAIM_RESEND_S)."""
+        if (tx.can_id >> 16) & 0xFF != PGN_ADDRESS_CLAIMED >> 8 or tx.can_id & 0xFF != (
+            self.address
+        ):
+            return
+        self.counters["claims_not_sent"] += 1
+        self._claim_due_s = min(self._claim_due_s, t_s + CLAIM_RESEND_S)
+        if self.state == CLAIMING:
+            self._claim_deadline_s = math.inf
+
     def poll(self, t_s: float) -> list[Tx]:
-        """Run the timers (claim wait, periods, delayed answers); returns frames to send now."""
+        """Run the timers (claims, periods, answers, BAM packets); returns frames to send now."""
+        out: list[Tx] = []
+        if self.state == CANNOT_CLAIM and t_s >= self._retry_s:
+            self.counters["claim_retries"] += 1
+            self.others.clear()  # rebuilt from the claims heard from here on
+            self._claim(t_s, self.config.preferred_address)
+        if t_s >= self._claim_due_s and self.address is not None:
+            out.append(self._claim_tx(t_s))
+        if t_s >= self._cannot_claim_due_s:
+            self._cannot_claim_due_s = math.inf
+            self.counters["cannot_claims_sent"] += 1
+            name_bytes = self.name.to_bytes(8, "little")
+            out.append(Tx(build_id(PGN_ADDRESS_CLAIMED, NULL_ADDRESS, PRIORITY_CLAIM), name_bytes))
         if self.state == CLAIMING and t_s >= self._claim_deadline_s:
             self.state = CLAIMED
+            self._failures = 0
             self._claim_deadline_s = math.inf
             for g in self._groups.values():
                 g.next_due_s = t_s if g.period_s is not None else math.inf
         if self.state == CLAIMED:
-            for g in self._groups.values():
-                if t_s >= g.next_due_s and g.period_s is not None:
-                    self._enqueue(("group", g.pgn, GLOBAL))
-                    g.next_due_s += g.period_s
-                    if g.next_due_s <= t_s:  # fell behind by a period or more: resync
-                        g.next_due_s = t_s + g.period_s
-        if self._delayed:
-            due = [d for d in self._delayed if d[0] <= t_s]
-            if due:
-                self._delayed = [d for d in self._delayed if d[0] > t_s]
-                for _, slot in due:
-                    self._enqueue(slot)
-        return self._flush(t_s)
+            out += self._periodic(t_s)
+        out += self._flush(t_s)
+        self.counters["sent"] += len(out)
+        return out
 
     def next_due_s(self) -> float:
         """The latest time `poll` should next be called (inf when nothing is pending)."""
-        due = self._claim_deadline_s
+        due = min(self._claim_deadline_s, self._claim_due_s, self._cannot_claim_due_s)
+        if self.state == CANNOT_CLAIM:
+            due = min(due, self._retry_s)
         if self.state == CLAIMED:
             for g in self._groups.values():
                 due = min(due, g.next_due_s)
-        for t, _ in self._delayed:
-            due = min(due, t)
+        if self._bam:
+            due = min(due, self._bam[0][0])
         if self._queue and self._tokens_t_s is not None:
             missing = max(0.0, 1.0 - self._tokens)
             due = min(due, self._tokens_t_s + missing / self.config.max_frames_per_s)
@@ -225,19 +300,41 @@ class Node:
     def _claim(self, t_s: float, address: int) -> None:
         self.address = address
         self.state = CLAIMING
-        self._claim_deadline_s = t_s + CLAIM_WAIT_S
-        # frames queued under another address must not go out under this one
-        self._queue = {s: None for s in self._queue if s == ("claim",)}
-        self._enqueue(("claim",), front=True)
+        self._claim_deadline_s = math.inf  # set when the claim frame goes out
+        self._claim_due_s = t_s
+        self._retry_s = math.inf
+        # answers queued under another address must not go out under this one
+        self._queue = {}
+        self._bam = []
 
-    def _cannot_claim(self) -> None:
+    def _claim_tx(self, t_s: float) -> Tx:
+        assert self.address is not None
+        self._claim_due_s = math.inf
+        self._claim_last_s = t_s
+        if self.state == CLAIMING and self._claim_deadline_s == math.inf:
+            self._claim_deadline_s = t_s + CLAIM_WAIT_S
+        self.counters["claims_sent"] += 1
+        name_bytes = self.name.to_bytes(8, "little")
+        return Tx(build_id(PGN_ADDRESS_CLAIMED, self.address, PRIORITY_CLAIM), name_bytes)
+
+    def _defend(self, t_s: float) -> None:
+        """Our claim again, at most once per CLAIM_DEFENCE_INTERVAL_S."""
+        if self._claim_due_s < math.inf:
+            self.counters["claims_deferred"] += 1
+            return
+        self._claim_due_s = max(t_s, self._claim_last_s + CLAIM_DEFENCE_INTERVAL_S)
+
+    def _cannot_claim(self, t_s: float) -> None:
         self.state = CANNOT_CLAIM
         self.address = None
-        self._claim_deadline_s = math.inf
-        self.counters["dropped_silent"] += len(self._queue)
+        self._claim_deadline_s = self._claim_due_s = math.inf
+        self.counters["dropped_silent"] += len(self._queue) + len(self._bam)
         self._queue = {}
-        self._delayed = []
-        self._enqueue(("cannot_claim",), front=True)
+        self._bam = []
+        self._cannot_claim_due_s = t_s
+        delay = min(CLAIM_RETRY_MAX_S, CLAIM_RETRY_S * 2.0**self._failures)
+        self._failures += 1
+        self._retry_s = t_s + delay + self._rng.uniform(0.0, CANNOT_CLAIM_MAX_DELAY_S)
 
     def _free_address(self) -> int | None:
         for address in ARBITRARY_RANGE:
@@ -263,14 +360,12 @@ class Node:
             return
         if other > self.name:  # our NAME is lower: we keep the address and say so again
             self.counters["contests_won"] += 1
-            self._enqueue(("claim",), front=True)
-            if self.state == CLAIMING:
-                self._claim_deadline_s = t_s + CLAIM_WAIT_S
+            self._defend(t_s)
             return
         self.counters["contests_lost"] += 1
         new = self._free_address() if self.arbitrary else None
         if new is None:
-            self._cannot_claim()
+            self._cannot_claim(t_s)
         else:
             self._claim(t_s, new)
 
@@ -288,10 +383,10 @@ class Node:
         if pgn == PGN_ADDRESS_CLAIMED:
             if self.state in (CLAIMING, CLAIMED):
                 if self._rate_ok(t_s, pgn, sa):
-                    self._enqueue(("claim",), front=True)
+                    self._defend(t_s)
             elif self.state == CANNOT_CLAIM and da == GLOBAL and self._rate_ok(t_s, pgn, sa):
                 delay = self._rng.uniform(0.0, CANNOT_CLAIM_MAX_DELAY_S)
-                self._delayed.append((t_s + delay, ("cannot_claim",)))
+                self._cannot_claim_due_s = min(self._cannot_claim_due_s, t_s + delay)
             return
         group = self._groups.get(pgn)
         if group is None and not to_us:
@@ -304,10 +399,10 @@ class Node:
             return
         if group is not None:
             reply_to = sa if to_us and is_pdu1(pgn) and sa != NULL_ADDRESS else GLOBAL
-            self._enqueue(("group", pgn, reply_to))
+            self._enqueue(t_s, ("group", pgn, reply_to))
             self.counters["requests_answered"] += 1
         else:
-            self._enqueue(("nack", sa, pgn))
+            self._enqueue(t_s, ("nack", sa, pgn))
 
     def _rate_ok(self, t_s: float, pgn: int, requester: int) -> bool:
         key = (pgn, requester)
@@ -321,37 +416,67 @@ class Node:
         self._answered[key] = t_s
         return True
 
+    def _on_tp_cm(self, t_s: float, can_id: int, data: bytes) -> None:
+        if self.state != CLAIMED or (can_id >> 8) & 0xFF != self.address:
+            return
+        if len(data) < 8 or data[0] != CONTROL_RTS:
+            return  # CTS, ACK and aborts to us belong to no session of ours
+        sa = can_id & 0xFF
+        if sa in (NULL_ADDRESS, GLOBAL):
+            return
+        pgn = data[5] | (data[6] << 8) | (data[7] << 16)
+        if pgn > MAX_PGN:
+            return  # names no group: no transfer to abort (and an abort could not carry it)
+        self.counters["tp_rts_aborted"] += 1
+        self._enqueue(t_s, ("abort", sa, pgn))
+
     # -- transmission
-    def _enqueue(self, slot: _Slot, front: bool = False) -> None:
+    def _periodic(self, t_s: float) -> list[Tx]:
+        out: list[Tx] = []
+        while self._bam and self._bam[0][0] <= t_s:
+            out.append(self._bam.pop(0)[1])
+        for g in self._groups.values():
+            if g.period_s is None or t_s < g.next_due_s:
+                continue
+            g.next_due_s += g.period_s
+            if g.next_due_s <= t_s:  # fell behind by a period or more: resync
+                g.next_due_s = t_s + g.period_s
+            out += self._group_frames(t_s, g, GLOBAL)
+        self.counters["periodic_sent"] += len(out)
+        return out
+
+    def _group_frames(self, t_s: float, g: _Group, da: int) -> list[Tx]:
+        """A group as one frame, or (longer than 8 bytes) its BAM: the announcement now, the
+        packets BAM_PACKET_GAP_S apart from `poll`."""
+        assert self.address is not None
+        if len(g.data) <= 8:
+            return [Tx(build_id(g.pgn, self.address, g.priority, da), g.data)]
+        if self._bam:
+            self.counters["bam_busy"] += 1
+            return []
+        frames = bam_frames(g.pgn, g.data, self.address, PRIORITY_TP, t_s, BAM_PACKET_GAP_S)
+        self._bam = [(t, Tx(can_id, data)) for t, can_id, data in frames[1:]]
+        return [Tx(frames[0][1], frames[0][2])]
+
+    def _enqueue(self, t_s: float, slot: _Slot) -> None:
         if slot in self._queue:
             return  # already waiting: it will carry the newest content when it goes
-        if len(self._queue) >= MAX_QUEUE and not front:
+        if len(self._queue) >= MAX_QUEUE:
             self.counters["tx_queue_full"] += 1
             return
-        if front:
-            self._queue = {slot: None, **self._queue}
-        else:
-            self._queue[slot] = None
+        self._queue[slot] = t_s
 
-    def _build(self, slot: _Slot) -> Tx | None:
+    def _build(self, t_s: float, slot: _Slot) -> Tx | None:
+        assert self.address is not None
         kind = slot[0]
-        name_bytes = self.name.to_bytes(8, "little")
-        if kind == "cannot_claim":
-            self.counters["cannot_claims_sent"] += 1
-            return Tx(build_id(PGN_ADDRESS_CLAIMED, NULL_ADDRESS, PRIORITY_CLAIM), name_bytes)
-        if self.address is None or self.state == CANNOT_CLAIM:
-            self.counters["dropped_silent"] += 1
-            return None
-        if kind == "claim":
-            self.counters["claims_sent"] += 1
-            return Tx(build_id(PGN_ADDRESS_CLAIMED, self.address, PRIORITY_CLAIM), name_bytes)
-        if self.state != CLAIMED:
-            return None
         if kind == "group":
             pgn, da = int(slot[1]), int(slot[2])  # type: ignore[call-overload]
-            g = self._groups[pgn]
-            return Tx(build_id(pgn, self.address, g.priority, da), g.data)
+            frames = self._group_frames(t_s, self._groups[pgn], da)
+            return frames[0] if frames else None
         requester, pgn = int(slot[1]), int(slot[2])  # type: ignore[call-overload]
+        if kind == "abort":
+            can_id, data = connection_abort(pgn, ABORT_NO_MORE_SESSIONS, self.address, requester)
+            return Tx(can_id, data)
         self.counters["nacks_sent"] += 1
         data = bytes(
             (
@@ -368,6 +493,7 @@ class Node:
         return Tx(build_id(PGN_ACK, self.address, PRIORITY_ACK, GLOBAL), data)
 
     def _flush(self, t_s: float) -> list[Tx]:
+        """Answers, as far as the token bucket allows."""
         cfg = self.config
         if self._tokens_t_s is not None and t_s > self._tokens_t_s:
             elapsed = t_s - self._tokens_t_s
@@ -377,13 +503,17 @@ class Node:
         if self._tokens_t_s is None or t_s > self._tokens_t_s:
             self._tokens_t_s = t_s
         out: list[Tx] = []
-        while self._queue and self._tokens >= 1.0:
-            slot = next(iter(self._queue))
+        if self.state != CLAIMED:
+            return out
+        while self._queue and self._tokens >= 1.0 - 1e-9:  # float error must not stall it
+            slot, since = next(iter(self._queue.items()))
             del self._queue[slot]
-            tx = self._build(slot)
+            if t_s - since > ANSWER_MAX_AGE_S:
+                self.counters["answers_late"] += 1
+                continue
+            tx = self._build(t_s, slot)
             if tx is None:
                 continue
             self._tokens -= 1.0
             out.append(tx)
-        self.counters["sent"] += len(out)
         return out

@@ -19,8 +19,14 @@ from typing import NamedTuple
 from vlsd.j1939.ids import GLOBAL, PGN_TP_CM, PGN_TP_DT, build_id, parse_id
 
 CONTROL_BAM = 0x20
-# Connection-mode control bytes (RTS, CTS, end of message ACK, abort): counted and ignored.
-CONTROL_CONNECTION_MODE = frozenset({0x10, 0x11, 0x13, 0xFF})
+CONTROL_RTS = 0x10
+CONTROL_ABORT = 0xFF
+# Connection-mode control bytes (RTS, CTS, end of message ACK, abort): not reassembled here (the
+# node answers an RTS addressed to it with a Connection Abort).
+CONTROL_CONNECTION_MODE = frozenset({CONTROL_RTS, 0x11, 0x13, CONTROL_ABORT})
+# J1939-21 Connection Abort reason 1: "already in one or more connection-managed sessions and
+# cannot support another".
+ABORT_NO_MORE_SESSIONS = 1
 
 BYTES_PER_PACKET = 7
 MIN_SIZE = 9  # shorter groups travel in one frame
@@ -187,6 +193,17 @@ class BamReassembler:
         del self._sessions[sa]
         counters["completed"] += 1
         return Reassembled(session.pgn, sa, bytes(session.buffer[: session.size]), t_s)
+
+
+def connection_abort(pgn: int, reason: int, sa: int, da: int) -> tuple[int, bytes]:
+    """TP.CM Connection Abort (control 255) from `sa` to `da` for a transfer of `pgn`: byte 2
+    the reason, bytes 3-5 0xFF, bytes 6-8 the PGN (J1939-21). Priority 7, TP's default."""
+    if not 0 <= pgn <= MAX_PGN:
+        raise ValueError(f"Expected a PGN 0..0x3FFFF, but got {pgn:#x}.")
+    data = bytes(
+        (CONTROL_ABORT, reason, 0xFF, 0xFF, 0xFF, pgn & 0xFF, (pgn >> 8) & 0xFF, pgn >> 16)
+    )
+    return build_id(PGN_TP_CM, sa, 7, da), data
 
 
 def bam_frames(
