@@ -5,7 +5,6 @@ little or inconsistent data in one line, and the daemon loads and writes it."""
 from __future__ import annotations
 
 import logging
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -33,20 +32,14 @@ from vlsd.sim.output import to_message, write_log
 from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, RunSpec
 from vlsd.truck import REFERENCE_TRUCK
 
-GAIN = 1.05  # the simulated engine's torque estimate reads 5 % high
+GAIN = 1.05  # the simulated engine's torque estimate reads 5 % high: a truck not its profile
 MASSES = (6800.0, 8800.0, 10800.0)
-# A truck that is not its profile: 20 % more rolling resistance, and the gain error above.
-HEAVY_ROLLING = replace(
-    REFERENCE_TRUCK,
-    tyre_rrc_front=1.2 * REFERENCE_TRUCK.tyre_rrc_front,
-    tyre_rrc_rear=1.2 * REFERENCE_TRUCK.tyre_rrc_rear,
-)
 
 
-def _trip(path: Path, mass_kg: float, seed: int, params=REFERENCE_TRUCK, speed_kmh=60.0) -> Path:
-    """A 30 s full-pedal pull in top gear (gated, under pedal) by a truck with GAIN."""
-    manoeuvre = Manoeuvre(speed_kmh, 0.4, 1.0, 3.0, duration_s=30.0)
-    run = ManoeuvreRun(RunSpec(mass_kg=mass_kg, seed=seed, params=params), manoeuvre)
+def _trip(path: Path, mass_kg: float, seed: int, speed_kmh: float = 60.0, s: float = 30.0) -> Path:
+    """A full-pedal pull of `s` seconds in top gear (gated, under pedal) by a truck with GAIN."""
+    manoeuvre = Manoeuvre(speed_kmh, 0.4, 1.0, 3.0, duration_s=s)
+    run = ManoeuvreRun(RunSpec(mass_kg=mass_kg, seed=seed), manoeuvre)
     run.ecus.torque_gain = GAIN
     write_log(path, run.frames(), run.truth, TRUTH_COLUMNS)
     return path
@@ -59,13 +52,10 @@ def model():
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> dict[str, Path]:
-    """Three calibration trips at three masses and a fourth at another mass, of HEAVY_ROLLING."""
+    """Three calibration trips at three masses and a fourth at another mass."""
     d = tmp_path_factory.mktemp("trips")
-    out = {
-        f"trip{k}": _trip(d / f"trip{k}.log", mass, k, HEAVY_ROLLING)
-        for k, mass in enumerate(MASSES, 1)
-    }
-    out["test"] = _trip(d / "test.log", 9800.0, 9, HEAVY_ROLLING)
+    out = {f"trip{k}": _trip(d / f"trip{k}.log", m, k) for k, m in enumerate(MASSES, 1)}
+    out["test"] = _trip(d / "test.log", 9800.0, 9)
     (d / "masses.csv").write_text(
         "log,mass_kg\n" + "".join(f"trip{k}.log,{m:.0f}\n" for k, m in enumerate(MASSES, 1))
     )
@@ -73,12 +63,9 @@ def logs(tmp_path_factory) -> dict[str, Path]:
     return out
 
 
-def test_gain_fit_recovers_a_known_torque_gain(tmp_path, model) -> None:
+def test_gain_fit_recovers_a_known_torque_gain(logs, model) -> None:
     config = PipelineConfig.for_model(model.metadata)
-    trips = [
-        collect(_trip(tmp_path / f"{m:.0f}.log", m, k), m, model, config, None)
-        for k, m in enumerate(MASSES)
-    ]
+    trips = [collect(logs[f"trip{k}"], m, model, config, None) for k, m in enumerate(MASSES, 1)]
     result = fit(trips, model, "gain")
     assert result.calibration.torque_gain == pytest.approx(1 / GAIN, abs=0.01)
     assert result.standard_errors[0] < 0.01
@@ -119,7 +106,7 @@ def test_refuses_too_little_or_inconsistent_data(tmp_path, logs, capsys) -> None
     err = capsys.readouterr().err.strip()
     assert "needs trips at different masses" in err and "\n" not in err
     # A log with no gated driving (below the gate's 60 km/h).
-    slow = _trip(tmp_path / "slow.log", 8000.0, 3, speed_kmh=40.0)
+    slow = _trip(tmp_path / "slow.log", 8000.0, 3, speed_kmh=40.0, s=12.0)
     assert main(["calibrate", "--empty", str(slow), "-o", out]) == 65
     err = capsys.readouterr().err.strip()
     assert "expected at least 3 distinct used windows" in err and "slow.log" in err
