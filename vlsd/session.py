@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +20,7 @@ from vlsd.calibration import Calibration
 from vlsd.errors import DataError
 from vlsd.model import LstmModel, load_model
 from vlsd.pipeline import Pipeline, PipelineConfig
+from vlsd.pipeline.signals import SignalReport
 
 
 @dataclass(frozen=True)
@@ -77,11 +78,18 @@ class SessionStats:
     reference_torque_source: str  # "EC1", "config" or "none"
     last_t_s: float | None  # the latest frame time
     published: Published
+    # every failing condition of the refused samples
+    conditions: Counter[str] = field(default_factory=Counter)
+    # which source supplies each signal, and who sent what
+    signals: dict[str, SignalReport] = field(default_factory=dict)
+    reference_torque_sa: int | None = None  # the EC1 sender in use
+    gearbox: str | None = None  # the gate's driveline rule in use at the latest frame
+    warnings: tuple[str, ...] = ()  # refused inputs, one sentence per kind, in order
 
     def to_dict(self) -> dict[str, Any]:
         """The summary as JSON-ready values (replay's summary line is built from it)."""
         out = asdict(self)
-        for key in ("rejections", "activation_rejections", "events", "transport"):
+        for key in ("rejections", "activation_rejections", "events", "transport", "conditions"):
             out[key] = dict(out[key])
         return out
 
@@ -159,7 +167,11 @@ class Session:
             return
         self._last_observe_t = t_s
         p = self._pipeline
-        self._aggregator.observe(t_s, p.latest("speed_mps", t_s), p.latest("parking_brake", t_s))
+        agg = self._aggregator
+        stops = agg.loading_stops
+        agg.observe(t_s, p.latest("speed_mps", t_s), p.latest("parking_brake", t_s))
+        if agg.loading_stops != stops:
+            p.new_load()
 
     def current(self) -> Published:
         return self._aggregator.current()

@@ -9,6 +9,8 @@ from typing import Any
 FEATURES = ("speed_mps", "accel_mps2", "engine_speed_rpm", "engine_torque_nm", "pedal_pct")
 
 ACCEL_SOURCES = ("vdc2", "accs", "wheel")
+# The gate's rule for a closed driveline (vlsd.pipeline.gate): auto reads it from the bus.
+GEARBOXES = ("auto", "manual", "amt", "torque_converter")
 # What the shipped models were trained on and the daemon's default: every truck has wheel speed.
 DEFAULT_ACCEL_SOURCE = "wheel"
 
@@ -23,6 +25,7 @@ DEFAULT_STALENESS_S = {
     "clutch_switch": 0.35,  # CCVS1
     "brake_switch": 0.35,  # CCVS1
     "driveline_engaged": 0.15,  # ETC1, 10 ms
+    "lockup_engaged": 0.15,  # ETC1
     "shift_in_process": 0.15,  # ETC1
     "current_gear": 0.35,  # ETC2, 100 ms
 }
@@ -41,7 +44,9 @@ class PipelineConfig:
     gap_s: float = 1.0  # silence longer than this ends everything held
     derived_accel_span_s: float = 1.0  # regression span for acceleration from wheel speed
     staleness_s: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_STALENESS_S))
-    sources: dict[str, int] = field(default_factory=dict)  # group -> only this SA (optional)
+    # group or signal (or "reference_torque") -> only this SA; a signal's own key wins
+    sources: dict[str, int] = field(default_factory=dict)
+    gearbox: str = "auto"  # the gate's driveline rule: manual, amt, torque_converter, auto
     # Gate reasons that only flag a window instead of ending it. Evaluation uses this to judge the
     # network on the paper's T4-T6 (braking, below 60 km/h) as the paper does; never the daemon.
     flag_only: tuple[str, ...] = ()
@@ -60,6 +65,10 @@ class PipelineConfig:
             raise ValueError(
                 f"Expected a window of at least 2 samples and a hop of at least 1, but got "
                 f"{self.window_s} s and {self.hop_s} s at {self.sample_rate_hz} Hz."
+            )
+        if self.gearbox not in GEARBOXES:
+            raise ValueError(
+                f"Expected gearbox one of {', '.join(GEARBOXES)}, but got {self.gearbox!r}."
             )
         flaggable = {"braking", "speed_low", "speed_high"}
         if not set(self.flag_only) <= flaggable:

@@ -1,0 +1,114 @@
+"""The gate: the conditions a 10 Hz sample must meet to enter a window, for each gearbox kind.
+
+Every sample needs fresh, valid values of the REQUIRED signals and a reference torque, the
+driveline closed, the top gear, the brake released and a speed within the window of the paper's
+data (60-95 km/h by default). "Driveline closed" depends on the gearbox (SAE J1939-71):
+
+- manual: the CCVS1 clutch switch (SPN 598) released;
+- amt (automated manual): ETC1 driveline engaged (SPN 560) and no shift in process (SPN 574);
+- torque_converter (e.g. Allison): ETC1 torque converter lockup engaged (SPN 573) and no shift
+  in process (SPN 574): only a locked converter passes the engine's torque without slip;
+- auto: from what the bus offers: the clutch switch while it is valid, else the lockup state
+  once any ETC1 has carried it (a torque-converter gearbox), else driveline engaged.
+
+The gear comes from ETC2's current gear (SPN 523) for every kind.
+
+`Gate.check` returns every failing condition of a sample, in the order of REASONS (the first
+is "the" reason, counted in `rejections`; all of them are counted in `conditions`).
+"""
+
+from __future__ import annotations
+
+from vlsd.pipeline.config import GEARBOXES, PipelineConfig
+from vlsd.pipeline.signals import Signals
+
+# Signals every accepted sample needs, in the order their trouble is reported.
+REQUIRED = (
+    "speed_mps",
+    "accel_mps2",
+    "engine_speed_rpm",
+    "actual_torque_pct",
+    "pedal_pct",
+    "brake_switch",
+    "current_gear",
+)
+
+# The gate's per-sample reasons, in the order of their VlsdMainRejection codes 1..8 (vlsd.publish).
+REASONS = (
+    "stale",  # a required signal older than its staleness limit (reason names the signal)
+    "invalid",  # a required signal "not available" or in error (names the signal)
+    "no_reference_torque",  # no EC1 yet and none configured
+    "clutch_open",  # the driveline is open: clutch, shift, or torque converter not locked up
+    "not_top_gear",
+    "braking",
+    "speed_low",
+    "speed_high",
+)
+
+# The signals that close the driveline, per gearbox kind, with the value each must hold.
+DRIVELINE = {
+    "manual": (("clutch_switch", 0.0),),
+    "amt": (("driveline_engaged", 1.0), ("shift_in_process", 0.0)),
+    "torque_converter": (("lockup_engaged", 1.0), ("shift_in_process", 0.0)),
+}
+
+
+class Gate:
+    def __init__(self, config: PipelineConfig, signals: Signals) -> None:
+        self.config = config
+        self.signals = signals
+        self._min_mps = config.min_speed_kmh / 3.6
+        self._max_mps = config.max_speed_kmh / 3.6
+
+    def gearbox(self, t: float) -> str:
+        """The gearbox kind whose rule applies at t (configured, or read from the bus)."""
+        kind = self.config.gearbox
+        if kind != "auto":
+            return kind
+        sig = self.signals
+        if sig.fresh("clutch_switch", t) is None:
+            return "manual"
+        if sig.by_name["lockup_engaged"].valid_from:
+            return "torque_converter"
+        return "amt"
+
+    def check(self, t: float, has_reference_torque: bool) -> list[str]:
+        """Every condition the sample at t fails (empty: it passes). A value is judged only
+        where it is fresh: a stale gear is "stale:current_gear", not also "not_top_gear"."""
+        sig = self.signals
+        failing: list[str] = []
+        unknown: set[str] = set()
+        for name in REQUIRED:
+            reason = sig.fresh(name, t)
+            if reason is not None:
+                failing.append(reason)
+                unknown.add(name)
+        if not has_reference_torque:
+            failing.append("no_reference_torque")
+        values = sig.by_name
+        open_ = False
+        for name, wanted in DRIVELINE[self.gearbox(t)]:
+            reason = sig.fresh(name, t)
+            if reason is not None:
+                failing.append(reason)
+            elif values[name].value != wanted:
+                open_ = True
+        if open_:
+            failing.append("clutch_open")
+        if (
+            "current_gear" not in unknown
+            and round(values["current_gear"].value) != self.config.top_gear
+        ):
+            failing.append("not_top_gear")
+        if "brake_switch" not in unknown and values["brake_switch"].value != 0.0:
+            failing.append("braking")
+        if "speed_mps" not in unknown:
+            speed = values["speed_mps"].value
+            if speed < self._min_mps:
+                failing.append("speed_low")
+            elif speed > self._max_mps:
+                failing.append("speed_high")
+        return failing
+
+
+__all__ = ["DRIVELINE", "GEARBOXES", "REASONS", "REQUIRED", "Gate"]
