@@ -20,6 +20,7 @@ from vlsd.calibration import Calibration
 from vlsd.errors import DataError
 from vlsd.model import LstmModel, load_model
 from vlsd.pipeline import Pipeline, PipelineConfig
+from vlsd.pipeline.core import usable_time
 from vlsd.pipeline.signals import SignalReport
 
 
@@ -157,7 +158,8 @@ class Session:
             reason = None if used else agg.last_reason
             estimate = WindowEstimate(window.t_start_s, window.t_end_s, mass_kg, reason)
             out.append((estimate, agg.current()))
-        self._observe(msg.timestamp)
+        if usable_time(msg.timestamp):  # a frame dropped for its time tells nothing of now
+            self._observe(msg.timestamp)
         return out
 
     def _observe(self, t_s: float) -> None:

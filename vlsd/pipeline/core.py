@@ -30,6 +30,11 @@ BACKWARD_TOLERANCE_S = 0.01  # loggers may reorder frames of different channels 
 MAX_TIMESTAMP_S = 1e10
 
 
+def usable_time(t_s: float) -> bool:
+    """A frame time the pipeline takes: finite, not negative, not absurdly large."""
+    return 0.0 <= t_s <= MAX_TIMESTAMP_S  # NaN fails every comparison
+
+
 class Pipeline:
     def __init__(self, config: PipelineConfig | None = None, codec: Codec | None = None) -> None:
         self.config = config or PipelineConfig()
@@ -72,7 +77,7 @@ class Pipeline:
         """One J1939 data frame (29-bit id); returns the windows completed by time `t_s`
         (usually none). A frame whose time is not finite, negative or absurdly large is
         counted (`bad_timestamp`) and dropped."""
-        if not (0.0 <= t_s <= MAX_TIMESTAMP_S):  # NaN fails every comparison
+        if not usable_time(t_s):
             self._counters["bad_timestamp"] += 1
             return []
         self._counters["frames"] += 1
@@ -228,6 +233,7 @@ class PipelineStats:
 __all__ = [
     "ACCEL_GROUPS",
     "MAX_TIMESTAMP_S",
+    "usable_time",
     "REASONS",
     "REQUIRED",
     "SOURCE_GROUPS",
