@@ -30,10 +30,15 @@ j1939:
     vehicle_system: 0           # 0..127
     vehicle_system_instance: 0  # 0..15
     industry_group: 1           # 0..7; 1 = on-highway
-  # Transmission bound: frames per second, all frames together (1..1000).
+  # Answers' bound: frames per second for answers to Requests (requested groups, NACKs,
+  # Connection Aborts; 1..1000). The periodic CVW, VLSD_STATUS and DM1 are not counted: a
+  # Request flood cannot silence them.
   max_frames_per_s: 20.0
   # A Request from one node for one group is answered at most once per this many seconds.
   request_interval_s: 0.1
+  # Another node's mass (a load sensor's CVW, or VW axle weights) differing from ours by more
+  # than this many percent of theirs sets DTC SPN 520196 FMI 2 in DM1 (0..100, above 0).
+  compare_tolerance_pct: 10.0
 
 truck:
   # The truck profile (docs/trucks.md): a shipped one, class2-rigid (VECTO class-2 rigid truck)

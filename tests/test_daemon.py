@@ -6,6 +6,7 @@ import io
 import json
 import logging
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -13,6 +14,7 @@ import sys
 import threading
 import time
 import uuid
+from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -25,13 +27,23 @@ from vlsd import daemon as daemon_module
 from vlsd.cli import main
 from vlsd.config import DaemonConfig, parse_config
 from vlsd.daemon import EX_IOERR, Daemon, receive_filters
+from vlsd.diagnostics import parse_dm1
 from vlsd.errors import EX_CONFIG, EX_DATAERR
 from vlsd.j1939.codec import Codec
-from vlsd.j1939.ids import GLOBAL, PGN_ACK, PGN_ADDRESS_CLAIMED, PGN_REQUEST, build_id, parse_id
+from vlsd.j1939.ids import (
+    GLOBAL,
+    PGN_ACK,
+    PGN_ADDRESS_CLAIMED,
+    PGN_DM1,
+    PGN_REQUEST,
+    build_id,
+    parse_id,
+)
 from vlsd.publish import PGN_CVW, PGN_VLSD_STATUS
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+from vlsd.statefile import save_state
 
 ROOT = Path(__file__).resolve().parent.parent
 TESTER_SA = 0x21
@@ -359,3 +371,197 @@ def test_process_notifies_ready_and_watchdog_and_exits_0_on_sigterm(
     assert proc.returncode == 0, err
     assert "SIGTERM: stopping" in err
     assert json.loads(state.read_text())["mass_kg"] == 9000.0
+
+
+# -- abuse, diagnostics and bus faults, on the daemon's own (injected) clock
+
+
+class ScriptedBus(can.BusABC):
+    """Frames arrive at their scripted times on a clock of the bus's own: a receive wait moves
+    the clock to the next frame or to the end of the wait, never sleeps. What the daemon sends
+    is kept with its time; `send_fails_until_s` refuses sends before that time ("Network is
+    down"). The daemon is stopped once the clock passes `end_s`."""
+
+    def __init__(
+        self,
+        frames: list[tuple[float, can.Message]],
+        end_s: float,
+        send_fails_until_s: float = -1.0,
+    ) -> None:
+        super().__init__(channel="scripted")
+        self.frames = sorted(frames, key=lambda f: f[0])
+        self.end_s = end_s
+        self.send_fails_until_s = send_fails_until_s
+        self.now_s = 0.0
+        self.sent: list[tuple[float, can.Message]] = []
+        self.daemon: Daemon | None = None
+        self._next = 0
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.now_s < self.send_fails_until_s:
+            raise can.CanOperationError("Network is down")
+        self.sent.append((self.now_s, msg))
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self.now_s > self.end_s and self.daemon is not None:
+            self.daemon.request_stop()
+        wait_end = self.now_s + max(timeout or 0.0, 1e-4)
+        if self._next < len(self.frames) and self.frames[self._next][0] <= wait_end:
+            t, msg = self.frames[self._next]
+            self._next += 1
+            self.now_s = max(self.now_s, t)
+            msg.timestamp = self.now_s
+            return msg
+        self.now_s = wait_end
+        return None
+
+    def shutdown(self) -> None:
+        super().shutdown()
+
+    def of_pgn(self, pgn: int, since_s: float = 0.0) -> list[tuple[float, can.Message]]:
+        return [
+            (t, m) for t, m in self.sent if parse_id(m.arbitration_id).pgn == pgn and t >= since_s
+        ]
+
+
+def run_scripted(
+    model: Path, tmp_path: Path, bus: ScriptedBus, **extra: Any
+) -> tuple[Daemon, ScriptedBus]:
+    cfg = parse_config(settings(model, tmp_path / "s.json", "x", **extra))
+    daemon = Daemon(cfg, bus=bus, clock=lambda: bus.now_s)
+    bus.daemon = daemon
+    try:
+        assert daemon.run() == 0
+    finally:
+        bus.shutdown()
+    return daemon, bus
+
+
+def ext(can_id: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=can_id, data=data, is_extended_id=True)
+
+
+@pytest.mark.parametrize("rate_hz", [50, 1000])
+def test_cvw_and_status_keep_their_periods_under_a_request_flood(
+    model_path: Path, tmp_path: Path, rate_hz: int
+) -> None:
+    """Requests to our address for random PGNs from 0.5 s to 10.5 s: CVW and VLSD_STATUS are
+    counted over those 10 s of the daemon's clock."""
+    rng = random.Random(rate_hz)
+    frames = [
+        (0.5 + k / rate_hz, ext(*request(rng.randrange(0x100, 0xEF00) & 0xFF00, da=128)))
+        for k in range(10 * rate_hz)
+    ]
+    daemon, bus = run_scripted(model_path, tmp_path, ScriptedBus(frames, end_s=10.6))
+    window = [(t, m) for t, m in bus.sent if 0.5 <= t < 10.5]
+    count = Counter(parse_id(m.arbitration_id).pgn for _, m in window)
+    assert count[PGN_CVW] == 10 and count[PGN_VLSD_STATUS] == 10 and count[PGN_DM1] == 10
+    assert 0 < count[PGN_ACK] <= 5 + 20 * 10  # NACKs within the answers' budget
+    node = daemon.node
+    assert node is not None and node.counters["requests"] == 10 * rate_hz
+    assert node.counters["tx_queue_full"] + node.counters["answers_late"] > 0
+
+
+def test_a_claim_flood_is_defended_at_a_bounded_rate_and_broadcast_goes_on(
+    model_path: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    higher = int.from_bytes(DaemonConfig().j1939.full_name.to_bytes(), "little") + 1
+    spoof = (build_id(PGN_ADDRESS_CLAIMED, 128, 6), higher.to_bytes(8, "little"))
+    frames = [(0.5 + k / 50, ext(*spoof)) for k in range(468)]  # 50/s for 9.36 s
+    with caplog.at_level(logging.INFO, logger="vlsd.daemon"):
+        daemon, bus = run_scripted(model_path, tmp_path, ScriptedBus(frames, end_s=10.6))
+    claims = bus.of_pgn(PGN_ADDRESS_CLAIMED, since_s=0.5)
+    assert all(parse_id(m.arbitration_id).sa == 128 for _, m in claims)
+    assert len(claims) <= 1 + 9.36 / 0.2 + 1
+    assert len([t for t, _ in bus.of_pgn(PGN_CVW) if 0.5 <= t < 10.5]) == 10
+    assert len([t for t, _ in bus.of_pgn(PGN_VLSD_STATUS) if 0.5 <= t < 10.5]) == 10
+    assert daemon.node is not None and daemon.node.counters["contests_won"] == 468
+    summary = [r.getMessage() for r in caplog.records if r.getMessage().startswith("network")]
+    assert 1 <= len(summary) <= 2  # one line per 10 s, not one per frame
+    assert "contests won" in summary[0] and "now SA 128 claimed" in summary[0]
+
+
+def test_a_claim_the_bus_refused_is_sent_again_and_nothing_else_goes_first(
+    model_path: Path, tmp_path: Path
+) -> None:
+    bus = ScriptedBus([], end_s=3.0, send_fails_until_s=1.0)  # the link is down for 1 s
+    daemon, bus = run_scripted(model_path, tmp_path, bus)
+    first = bus.sent[0]
+    assert parse_id(first[1].arbitration_id).pgn == PGN_ADDRESS_CLAIMED
+    assert 1.0 <= first[0] <= 1.0 + 0.25 + daemon_module.MAX_WAIT_S
+    others = [t for t, m in bus.sent if parse_id(m.arbitration_id).pgn != PGN_ADDRESS_CLAIMED]
+    assert others and min(others) >= first[0] + 0.25  # the 250 ms count from the claim sent
+    assert daemon.node is not None and daemon.node.counters["claims_not_sent"] >= 3
+
+
+def test_dm1_rts_abort_other_mass_and_bus_errors(
+    model_path: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    cvw_other = ext(
+        build_id(PGN_CVW, 0x2B, 6),
+        Codec.default().encode(
+            "CVW", {"powered_vehicle_weight_kg": 11000.0, "gross_combination_weight_kg": 11000.0}
+        ),
+    )
+    rts = ext(build_id(0xEC00, TESTER_SA, 7, 128), bytes((0x10, 100, 0, 15, 0xFF, 0xE3, 0xFE, 0)))
+    busoff = can.Message(arbitration_id=0x40, data=bytes(8), is_error_frame=True)
+    passive = can.Message(arbitration_id=0x04, data=bytes((0, 0x10, 0, 0, 0, 0, 0, 0)))
+    passive.is_error_frame = True
+    restarted = can.Message(arbitration_id=0x100, data=bytes(8), is_error_frame=True)
+    frames = [(1.0, rts), (1.5, ext(*request(0xFECA, da=128)))]
+    frames += [(2.0 + k, cvw_other) for k in range(3)]
+    frames += [(3.0 + k * 0.01, passive) for k in range(20)]  # 20 frames, one change
+    frames += [(3.5, busoff), (3.6, restarted)]
+    with caplog.at_level(logging.INFO, logger="vlsd.daemon"):
+        daemon, bus = run_scripted(
+            model_path, tmp_path, ScriptedBus(frames, end_s=5.0), state_file=None
+        )
+    abort = [m for _, m in bus.of_pgn(0xEC00) if parse_id(m.arbitration_id).da == TESTER_SA]
+    assert [bytes(m.data) for m in abort] == [bytes((0xFF, 1, 0xFF, 0xFF, 0xFF, 0xE3, 0xFE, 0))]
+    dm1 = bus.of_pgn(PGN_DM1)
+    assert len([t for t, _ in dm1 if t < 5.0]) >= 5  # 1 s period plus the answered request
+    # no truck on the bus: its inputs are missing (or nothing evaluated yet); never an error
+    lamp, dtcs = parse_dm1(bytes(dm1[0][1].data))
+    assert lamp == 0 and all(d.spn < 520192 for d in dtcs)
+    assert daemon.published is not None and daemon.published.mass_kg is None
+    assert daemon.other_diff_pct is None  # no mass of ours: nothing to compare
+    warnings = [r.getMessage() for r in caplog.records if "CAN controller" in r.getMessage()]
+    assert [w.split(" (")[0] for w in warnings] == [
+        "CAN controller error-passive",
+        "CAN controller bus-off",
+        "CAN controller error-active",
+    ]
+    assert daemon.stats.error_frames == 22
+
+
+def test_another_nodes_mass_is_compared_not_taken_and_own_faults_light_the_amber_lamp(
+    model_path: Path, tmp_path: Path
+) -> None:
+    state = tmp_path / "state.json"
+    save_state(
+        state,
+        {"mass_kg": 9000.0, "spread_kg": 100.0, "t_s": 1.0, "windows_used": 5, "model": "x"},
+    )
+    other = Codec.default().encode(
+        "CVW", {"powered_vehicle_weight_kg": 11000.0, "gross_combination_weight_kg": 11000.0}
+    )
+    frames = [(1.0 + k, ext(build_id(PGN_CVW, 0x2B, 6), other)) for k in range(4)]
+    _, bus = run_scripted(
+        model_path,
+        tmp_path,
+        ScriptedBus(frames, end_s=5.0),
+        state_file=str(state),
+        j1939={"compare_tolerance_pct": 15.0},
+    )
+    ours = [decode(m) for t, m in bus.of_pgn(PGN_CVW) if parse_id(m.arbitration_id).sa == 128]
+    assert {c["gross_combination_weight_kg"] for c in ours} == {9000.0}  # never theirs
+    status = decode(bus.of_pgn(PGN_VLSD_STATUS, since_s=2.5)[-1][1])
+    assert status["other_mass_diff_pct"] == -18.0  # (9000 - 11000) / 11000, 1 %/bit
+    lamp, dtcs = parse_dm1(bytes(bus.of_pgn(PGN_DM1, since_s=2.5)[-1][1].data))
+    assert (520196, 2) in {(d.spn, d.fmi) for d in dtcs}
+    assert lamp == 0x04  # amber: our own fault (a mass that disagrees)
+
+    state.write_text("{not json")  # set aside at start: the state-file fault
+    _, bus = run_scripted(model_path, tmp_path, ScriptedBus([], end_s=2.5), state_file=str(state))
+    lamp, dtcs = parse_dm1(bytes(bus.of_pgn(PGN_DM1)[-1][1].data))
+    assert (520193, 31) in {(d.spn, d.fmi) for d in dtcs} and lamp == 0x04

@@ -3,11 +3,23 @@
 `open_bus` takes its settings from its arguments only: `ignore_config=True`, so python-can does
 not merge `/etc/can.conf`, `~/.canrc` or `CAN_*` variables into them. `paced` is the one pacing
 loop (the simulator's `--send`, `vlsd replay --send` and `vlsd demo` all send through it).
+
+SocketCAN's receive queue: `set_receive_buffer` asks for a buffer (SO_RCVBUFFORCE where the
+process may, else SO_RCVBUF, which the kernel caps at net.core.rmem_max; the kernel doubles the
+value asked for, for its bookkeeping, socket(7)). `kernel_drops` reads the socket's drop count,
+the frames the kernel threw away because the queue was full: the counter SO_RXQ_OVFL would
+attach to each frame, read here with getsockopt(SO_MEMINFO) (SK_MEMINFO_DROPS, Linux
+linux/sock_diag.h), because python-can's socketcan receive asks for one ancillary item (the
+timestamp) and asserts it gets exactly one. `BusHealth` turns error frames
+(linux/can/error.h) into the controller's state, so that a change is logged once.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import socket
+import struct
 import time
 from collections.abc import Iterable, Iterator, Sequence
 from typing import Any
@@ -42,6 +54,90 @@ def open_bus(
         ) from None
     except (can.CanError, OSError, ValueError) as exc:
         raise VlsdError(f"cannot open {interface} bus {channel!r}: {exc}") from None
+
+
+SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
+SO_MEMINFO = 55  # linux/asm-generic/socket.h
+SK_MEMINFO_VARS = 9  # linux/sock_diag.h: SK_MEMINFO_DROPS is the last
+# What one queued CAN frame costs the receive buffer (its skb's truesize): measured on Linux 6.1
+# as the stock 212,992-byte buffer holding 277-278 frames.
+FRAME_COST_BYTES = 768
+
+
+def _socket(bus: can.BusABC) -> socket.socket | None:
+    sock = getattr(bus, "socket", None)
+    return sock if isinstance(sock, socket.socket) else None
+
+
+def set_receive_buffer(bus: can.BusABC, nbytes: int) -> int | None:
+    """Ask for an `nbytes` receive buffer; returns what the kernel granted (None: no socket)."""
+    sock = _socket(bus)
+    if sock is None:
+        return None
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_RCVBUFFORCE, nbytes)
+    except OSError:  # not privileged (CAP_NET_ADMIN): capped at net.core.rmem_max
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, nbytes)
+    return int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+
+
+def kernel_drops(bus: can.BusABC) -> int | None:
+    """Frames the kernel dropped for a full receive queue since the socket opened (None where
+    the bus has no socket or the kernel cannot say)."""
+    sock = _socket(bus)
+    if sock is None:
+        return None
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, 4 * SK_MEMINFO_VARS)
+    except OSError:
+        return None
+    if len(raw) < 4 * SK_MEMINFO_VARS:
+        return None
+    return int(struct.unpack_from(f"{SK_MEMINFO_VARS}I", raw)[SK_MEMINFO_VARS - 1])
+
+
+# linux/can/error.h: error classes in the id, controller state in data[1]
+CAN_ERR_CRTL = 0x004
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_RESTARTED = 0x100
+CAN_ERR_CRTL_WARNING = 0x04 | 0x08  # RX or TX error counter reached the warning level
+CAN_ERR_CRTL_PASSIVE = 0x10 | 0x20  # RX or TX error passive
+CAN_ERR_CRTL_ACTIVE = 0x40  # back to error active
+ERROR_ACTIVE = "error-active"
+ERROR_WARNING = "error-warning"
+ERROR_PASSIVE = "error-passive"
+BUS_OFF = "bus-off"
+
+
+class BusHealth:
+    """The CAN controller's state from its error frames, and a count of them."""
+
+    def __init__(self) -> None:
+        self.state = ERROR_ACTIVE
+        self.error_frames = 0
+
+    def feed(self, msg: can.Message) -> str | None:
+        """Take one error frame; the new state when this frame changes it, else None."""
+        self.error_frames += 1
+        cls = msg.arbitration_id
+        data = bytes(msg.data)
+        new = self.state
+        if cls & CAN_ERR_BUSOFF:
+            new = BUS_OFF
+        elif cls & CAN_ERR_RESTARTED:
+            new = ERROR_ACTIVE
+        elif cls & CAN_ERR_CRTL and len(data) > 1:
+            if data[1] & CAN_ERR_CRTL_PASSIVE:
+                new = ERROR_PASSIVE
+            elif data[1] & CAN_ERR_CRTL_WARNING:
+                new = ERROR_WARNING
+            elif data[1] & CAN_ERR_CRTL_ACTIVE:
+                new = ERROR_ACTIVE
+        if new == self.state:
+            return None
+        self.state = new
+        return new
 
 
 def paced(
@@ -83,4 +179,11 @@ def send_paced(
     return sum(1 for _ in paced(bus, messages, rate, keep_timestamps))
 
 
-__all__ = ["open_bus", "paced", "send_paced"]
+__all__ = [
+    "BusHealth",
+    "kernel_drops",
+    "open_bus",
+    "paced",
+    "send_paced",
+    "set_receive_buffer",
+]

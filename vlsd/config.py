@@ -53,6 +53,7 @@ class J1939Config:
     name: Name = field(default_factory=lambda: Name(function=255))
     max_frames_per_s: float = 20.0
     request_interval_s: float = 0.1
+    compare_tolerance_pct: float = 10.0  # another node's mass this far from ours: a DTC
 
     @property
     def full_name(self) -> Name:
@@ -287,6 +288,9 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
         name=_name(j.section("name")),
         max_frames_per_s=j.real("max_frames_per_s", d_j.max_frames_per_s, 1.0, 1000.0),
         request_interval_s=j.real("request_interval_s", d_j.request_interval_s, 0.0, 10.0),
+        compare_tolerance_pct=j.real(
+            "compare_tolerance_pct", d_j.compare_tolerance_pct, 0.0, 100.0, lo_open=True
+        ),
     )
     j.done()
 

@@ -11,7 +11,19 @@ STOPPING=1, save the state, close the bus, exit 0.
 
 Per-frame trouble is counted (pipeline, transport, node counters) and never fatal. A failure to
 receive ends the process with EX_IOERR (74) so that systemd restarts it; so does a bus that has
-refused every transmission for SEND_FAILURE_LIMIT_S.
+refused every transmission for SEND_FAILURE_LIMIT_S. A frame the bus refused is reported to the
+node (a refused address claim is not a claim: vlsd.j1939.node).
+
+Diagnostics (vlsd.diagnostics): DM1 every second with the active trouble codes (missing inputs,
+our own faults), answered on request too; another node's CVW or VW is compared with our mass
+(VLSD_STATUS VlsdOtherMassDiff, a DTC past `j1939.compare_tolerance_pct`) and never used.
+
+The bus itself: the socket's receive buffer is raised to RECEIVE_BUFFER_BYTES (a few seconds of
+a full bus, vlsd.bus), the kernel's drop count is read every DM1 period (stats `rx_dropped`,
+a DTC), and the controller's error state is followed from error frames: each change is logged
+once. Address contests, Request floods and drops are logged as one summary line per
+NETWORK_SUMMARY_S in which anything happened, not per frame; losing an address, Cannot Claim
+and a claimed address are logged when they happen.
 """
 
 from __future__ import annotations
@@ -31,12 +43,13 @@ from typing import Any, TextIO
 import can
 
 from vlsd.aggregate import Published
-from vlsd.bus import open_bus
+from vlsd.bus import FRAME_COST_BYTES, BusHealth, kernel_drops, open_bus, set_receive_buffer
 from vlsd.calibration import EmptyTripWatch, calibration_for, file_digest
 from vlsd.config import DaemonConfig, check_state_file
+from vlsd.diagnostics import DM1_PERIOD_S, Diagnostics, OtherMass, difference_pct, dm1_payload
 from vlsd.errors import ConfigError, VlsdError
 from vlsd.j1939.codec import Codec
-from vlsd.j1939.ids import PGN_ADDRESS_CLAIMED, PGN_REQUEST, PGN_TP_CM, PGN_TP_DT
+from vlsd.j1939.ids import PGN_ADDRESS_CLAIMED, PGN_DM1, PGN_REQUEST, PGN_TP_CM, PGN_TP_DT
 from vlsd.j1939.node import Node, NodeConfig, Tx
 from vlsd.model import load_model
 from vlsd.pipeline.core import groups_read
@@ -65,6 +78,28 @@ REFERENCE_TORQUE_TOLERANCE = 0.02
 STATS_PERIOD_S = 600.0
 PRIORITY_CVW = 6
 PRIORITY_STATUS = 6
+PRIORITY_DM1 = 6
+NETWORK_SUMMARY_S = 10.0
+# 8 MiB asked (the kernel doubles it): ~21,800 queued frames at FRAME_COST_BYTES each, 5.5 s of a
+# full 500 kbit/s bus (~4,000 frames/s). Without CAP_NET_ADMIN the kernel caps it at
+# net.core.rmem_max (systemd/60-vlsd-rmem.conf raises that).
+RECEIVE_BUFFER_BYTES = 8 * 1024 * 1024
+FULL_BUS_FRAMES_PER_S = 4000  # 500 kbit/s / ~128 bits per 8-byte extended frame
+OTHER_MASS_GROUPS = ("CVW", "VW")  # another node's mass: compared, never taken for ours
+# The node counters the network summary reports, with their words.
+SUMMARY_COUNTERS = (
+    ("contests_won", "contests won"),
+    ("contests_lost", "contests lost"),
+    ("claims_sent", "claims sent"),
+    ("claims_deferred", "contests answered by a claim already due"),
+    ("claims_not_sent", "claims refused by the bus"),
+    ("claim_retries", "new claims after Cannot Claim"),
+    ("requests", "requests"),
+    ("nacks_sent", "NACKs"),
+    ("tx_queue_full", "answers dropped (queue full)"),
+    ("answers_late", "answers dropped (late)"),
+    ("tp_rts_aborted", "RTS aborted"),
+)
 PDU1_READ = (PGN_TP_CM, PGN_TP_DT, PGN_REQUEST, PGN_ADDRESS_CLAIMED)
 PDU2_MASK = 0x03FFFF00  # EDP, DP, PF, PS: the PGN of a PDU2 group, any priority and SA
 PDU1_MASK = 0x03FF0000  # EDP, DP, PF: a PDU1 group to any destination, any priority and SA
@@ -77,6 +112,10 @@ def receive_filters(accel_source: str, codec: Codec | None = None) -> list[dict[
     filters = [
         {"can_id": codec.group(n).pgn << 8, "can_mask": PDU2_MASK, "extended": True}
         for n in groups_read(accel_source)
+    ]
+    filters += [
+        {"can_id": codec.group(n).pgn << 8, "can_mask": PDU2_MASK, "extended": True}
+        for n in OTHER_MASS_GROUPS
     ]
     filters += [{"can_id": pgn << 8, "can_mask": PDU1_MASK, "extended": True} for pgn in PDU1_READ]
     return filters
@@ -117,6 +156,8 @@ class _Stats:
     send_failures: int = 0
     frame_exceptions: int = 0
     states_saved: int = 0
+    rx_dropped: int = 0  # frames the kernel dropped: receive queue full
+    error_frames: int = 0
     events: Counter[str] = field(default_factory=Counter)
 
 
@@ -155,6 +196,17 @@ class Daemon:
         self._status_stats: SessionStats | None = None  # at the last status frame
         self._empty_watch: EmptyTripWatch | None = None  # truck.calibrate_when_empty
         self._rejection = REJECTION_NOT_AVAILABLE
+        j = config.j1939
+        self.diagnostics = Diagnostics(config.truck.accel_source, j.compare_tolerance_pct)
+        self.other_mass = OtherMass()
+        self.other_diff_pct: float | None = None
+        self.bus_health = BusHealth()
+        self._codec = Codec.default()
+        self._other_pgns = {self._codec.group(n).pgn: n for n in OTHER_MASS_GROUPS}
+        self._dm1_stats: SessionStats | None = None  # at the last DM1
+        self._dm1_exceptions = 0
+        self._drops_base: int | None = None
+        self._summary_counts: dict[str, int] = {}
         self.start_s = clock()
         self.ready_s: float | None = None
 
@@ -168,7 +220,10 @@ class Daemon:
         check_state_file(cfg.state_file)
         held: float | None = None
         if cfg.state_file is not None:
-            mass = held_mass_kg(load_state(cfg.state_file))
+            existed = Path(cfg.state_file).exists()
+            state = load_state(cfg.state_file)
+            self.diagnostics.state_file_fault = existed and state is None  # set aside as .bad
+            mass = held_mass_kg(state)
             if mass is not None:
                 if mass < cfg.truck.curb_mass_kg:
                     log.warning(
@@ -216,10 +271,22 @@ class Daemon:
     def _open_bus(self) -> can.BusABC:
         b = self.config.bus
         filters = receive_filters(self.config.truck.accel_source)
-        if self.bus is None:
-            return open_bus(b.interface, b.channel, b.bitrate, can_filters=filters)
-        self.bus.set_filters(filters)  # type: ignore[arg-type]
-        return self.bus
+        if self.bus is not None:
+            self.bus.set_filters(filters)  # type: ignore[arg-type]
+            return self.bus
+        bus = open_bus(b.interface, b.channel, b.bitrate, can_filters=filters)
+        granted = set_receive_buffer(bus, RECEIVE_BUFFER_BYTES)
+        if granted is not None:
+            frames = granted // FRAME_COST_BYTES
+            short = granted < 2 * RECEIVE_BUFFER_BYTES
+            log.info(
+                "receive buffer %d bytes: about %d frames, %.1f s of a full 500 kbit/s bus%s",
+                granted,
+                frames,
+                frames / FULL_BUS_FRAMES_PER_S,
+                f" (asked for {RECEIVE_BUFFER_BYTES}: raise net.core.rmem_max)" if short else "",
+            )
+        return bus
 
     def _make_node(self, published: Published) -> Node:
         j = self.config.j1939
@@ -243,6 +310,7 @@ class Daemon:
             PRIORITY_STATUS,
             self.config.status_period_s,
         )
+        node.add_group(PGN_DM1, dm1_payload([]), PRIORITY_DM1, DM1_PERIOD_S)
         return node
 
     # -- the loop
@@ -277,6 +345,8 @@ class Daemon:
         notifier = self.notifier
         clock = self.clock
         next_stats = clock() + STATS_PERIOD_S
+        next_summary = clock() + NETWORK_SUMMARY_S
+        self._summary_counts = dict(node.counters)
         last_node_state = node.state
         while not self._stop.is_set():
             now = clock()
@@ -293,6 +363,8 @@ class Daemon:
             if msg is not None:
                 self.stats.frames += 1
                 tx += self._on_message(msg, now, session, node)
+            if now >= node.group_due_s(PGN_DM1):
+                self._refresh_dm1(now, session, node)
             if now >= node.group_due_s(PGN_VLSD_STATUS):
                 self._refresh_status(session, node)
             tx += node.poll(now)
@@ -301,7 +373,10 @@ class Daemon:
             notifier.watchdog()
             if node.state != last_node_state:
                 last_node_state = node.state
-                self._on_node_state(node)
+                self._on_node_state(now, node)
+            if now >= next_summary:
+                next_summary = now + NETWORK_SUMMARY_S
+                self._network_summary(node)
             if now >= next_stats:
                 next_stats = now + STATS_PERIOD_S
                 log.info("stats: %s", self._stats_text())
@@ -310,8 +385,11 @@ class Daemon:
     def _on_message(self, msg: can.Message, now: float, session: Session, node: Node) -> list[Tx]:
         tx: list[Tx] = []
         try:
-            if msg.is_extended_id and not msg.is_error_frame and not msg.is_remote_frame:
+            if msg.is_error_frame:
+                self._on_error_frame(msg)
+            elif msg.is_extended_id and not msg.is_remote_frame:
                 tx = node.on_frame(now, msg.arbitration_id, bytes(msg.data))
+                self._other_mass(now, msg, node)
             records = session.feed(msg)
             published = [p for _, p in records]
             if records and self._empty_watch is not None:
@@ -327,6 +405,70 @@ class Daemon:
         if published and not self._torque_checked:
             self._check_reference_torque(session.stats())
         return tx
+
+    def _on_error_frame(self, msg: can.Message) -> None:
+        self.stats.error_frames += 1
+        change = self.bus_health.feed(msg)
+        if change is not None:
+            log.warning(
+                "CAN controller %s (error frame %#x; %d error frames so far)",
+                change,
+                msg.arbitration_id,
+                self.stats.error_frames,
+            )
+
+    def _other_mass(self, now: float, msg: can.Message, node: Node) -> None:
+        """Another node's CVW or VW: kept for the comparison only."""
+        group = self._other_pgns.get((msg.arbitration_id >> 8) & 0x3FFFF)
+        sa = msg.arbitration_id & 0xFF
+        if group is None or sa == node.address or len(msg.data) < 8:
+            return
+        values = self._codec.decode_payload(self._codec.group(group), bytes(msg.data))
+        if group == "CVW":
+            self.other_mass.on_cvw(now, sa, values)
+        else:
+            self.other_mass.on_vw(now, sa, values)
+
+    def _refresh_dm1(self, now: float, session: Session, node: Node) -> None:
+        """Before each DM1: the active codes from the last second's rejections and faults, the
+        kernel's drop count, the comparison with another node's mass."""
+        stats = session.stats()
+        rejections = Counter(stats.rejections)
+        if self._dm1_stats is not None:
+            rejections -= Counter(self._dm1_stats.rejections)
+        self._dm1_stats = stats
+        exceptions = self.stats.frame_exceptions - self._dm1_exceptions
+        self._dm1_exceptions = self.stats.frame_exceptions
+        self._read_drops(now)
+        other = self.other_mass.mass_kg(now)
+        ours = self.published.mass_kg if self.published is not None else None
+        self.other_diff_pct = difference_pct(ours, None if other is None else other[1])
+        dtcs = self.diagnostics.update(now, rejections, exceptions, self.other_diff_pct)
+        node.set_data(PGN_DM1, dm1_payload(dtcs, amber=self.diagnostics.amber()))
+
+    def _read_drops(self, now: float) -> None:
+        total = None if self.bus is None else kernel_drops(self.bus)
+        if total is None:
+            return
+        if self._drops_base is None:
+            self._drops_base = total
+        dropped = total - self._drops_base
+        if dropped > self.stats.rx_dropped:
+            self.diagnostics.frames_dropped(now)
+        self.stats.rx_dropped = dropped
+
+    def _network_summary(self, node: Node) -> None:
+        """One line for the last NETWORK_SUMMARY_S, if contests, floods or drops happened."""
+        last = self._summary_counts
+        counts = {**node.counters, "rx_dropped": self.stats.rx_dropped}
+        self._summary_counts = counts
+        words = dict(SUMMARY_COUNTERS, rx_dropped="frames dropped by the kernel")
+        changed = [k for k in words if counts[k] != last.get(k, 0)]
+        if changed in ([], ["requests"]):
+            return  # nothing but answered requests: normal traffic
+        parts = [f"{words[k]} {counts[k] - last.get(k, 0)}" for k in changed]
+        where = f"SA {node.address} {node.state}" if node.address is not None else node.state
+        log.warning("network, last %.0f s: %s; now %s", NETWORK_SUMMARY_S, ", ".join(parts), where)
 
     def _publish(self, p: Published, node: Node) -> None:
         before = self.published
@@ -365,7 +507,9 @@ class Daemon:
             save_state(self.config.state_file, state)
         except (VlsdError, ValueError) as exc:  # a full disk must not stop the sensor
             log.error("%s", exc)
+            self.diagnostics.state_file_fault = True
             return False
+        self.diagnostics.state_file_fault = False
         self._saved_this_run = True
         self._saved_mass_kg = p.mass_kg
         self._saved_at = self.clock()
@@ -403,7 +547,7 @@ class Daemon:
             node.set_data(PGN_VLSD_STATUS, self._status_data(self.published))
 
     def _status_data(self, p: Published) -> bytes:
-        return published_status(p, self._rejection)
+        return published_status(p, self._rejection, other_mass_diff_pct=self.other_diff_pct)
 
     def _send(self, frames: list[Tx]) -> bool:
         """Send frames; False when the bus has refused transmissions for too long."""
@@ -415,6 +559,8 @@ class Daemon:
             except (can.CanError, OSError) as exc:
                 self.stats.send_failures += 1
                 now = self.clock()
+                if self.node is not None:
+                    self.node.not_sent(now, tx)
                 if self._send_failing_since is None:
                     self._send_failing_since = now
                     log.warning("bus send failed: %s", exc)
@@ -426,12 +572,20 @@ class Daemon:
             self.stats.sent += 1
         return True
 
-    def _on_node_state(self, node: Node) -> None:
+    def _on_node_state(self, now: float, node: Node) -> None:
+        """Claimed and Cannot Claim are logged as they happen; of the addresses tried in between
+        only the first after a summary (a spoofer can make us walk through 120 of them)."""
         if node.state == "claimed":
             log.info("address %d claimed", node.address)
+            self.diagnostics.address_regained(now)
         elif node.state == "cannot_claim":
-            log.error("no address could be claimed: sent Cannot Claim; not transmitting")
-        else:
+            log.error(
+                "no address could be claimed (%d contests lost so far): sent Cannot Claim; "
+                "silent until a new attempt",
+                node.counters["contests_lost"],
+            )
+            self.diagnostics.address_lost(now)
+        elif node.counters["contests_lost"] == self._summary_counts.get("contests_lost", 0) + 1:
             log.warning("address contest lost; now claiming %s", node.address)
         self.notifier.status(self._status_text())
 
@@ -456,6 +610,7 @@ class Daemon:
         parts = [f"frames={s.frames}", f"sent={s.sent}", f"send_failures={s.send_failures}"]
         if s.frame_exceptions:
             parts.append(f"frame_exceptions={s.frame_exceptions}")
+        parts += [f"rx_dropped={s.rx_dropped}", f"error_frames={s.error_frames}"]
         if self.session is not None:
             stats = self.session.stats()
             parts.append(f"windows={stats.windows}")

@@ -106,8 +106,10 @@ def status_payload(
     windows_used: int,
     last_window_mass_kg: float | None,
     codec: Codec | None = None,
+    other_mass_diff_pct: float | None = None,
 ) -> bytes:
-    """VLSD_STATUS as laid out in the DBC."""
+    """VLSD_STATUS as laid out in the DBC (`other_mass_diff_pct`: our mass against another
+    node's, vlsd.diagnostics; None sends "not available")."""
     if state not in STATE_CODES:
         raise ValueError(f"Expected a state in {', '.join(STATE_CODES)}, but got {state!r}.")
     if not 0 <= rejection <= 15:
@@ -122,14 +124,26 @@ def status_payload(
             "spread_kg": spread_kg,
             "windows_used": float(windows_used),
             "last_window_mass_kg": last_window_mass_kg,
+            "other_mass_diff_pct": other_mass_diff_pct,
         },
     )
 
 
-def published_status(p: Published, rejection: int, codec: Codec | None = None) -> bytes:
+def published_status(
+    p: Published,
+    rejection: int,
+    codec: Codec | None = None,
+    other_mass_diff_pct: float | None = None,
+) -> bytes:
     """VLSD_STATUS for a published estimate and a main rejection code."""
     return status_payload(
-        p.state, rejection, p.spread_kg, p.windows_used, p.last_window_mass_kg, codec
+        p.state,
+        rejection,
+        p.spread_kg,
+        p.windows_used,
+        p.last_window_mass_kg,
+        codec,
+        other_mass_diff_pct,
     )
 
 

@@ -73,5 +73,6 @@ SIGNAL_NAMES: dict[str, dict[str, tuple[str, float]]] = {
         "VlsdSpread": ("spread_kg", 1.0),
         "VlsdWindowsUsed": ("windows_used", 1.0),
         "VlsdLastWindowMass": ("last_window_mass_kg", 1.0),
+        "VlsdOtherMassDiff": ("other_mass_diff_pct", 1.0),
     },
 }
