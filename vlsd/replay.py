@@ -20,6 +20,7 @@ import can
 from vlsd.aggregate import Published
 from vlsd.logs import log_format, read_log
 from vlsd.pipeline.config import PipelineConfig
+from vlsd.pipeline.reasons import explain_conditions
 from vlsd.session import Session, SessionStats, WindowEstimate
 
 
@@ -92,6 +93,14 @@ def explain(stats: SessionStats, config: PipelineConfig, frames: int | None = No
     return text
 
 
+def physical_reasons(stats: SessionStats, config: PipelineConfig) -> list[str]:
+    """Why samples were refused, as sentences (empty when an estimate is published)."""
+    if stats.published.mass_kg is not None:
+        return []
+    refused = sum(stats.rejections.values())
+    return explain_conditions(stats.conditions, refused, stats.signals, config, stats.gearbox)
+
+
 @dataclass
 class Replay:
     """One log replayed: every window with the estimate published after it, and the summary
@@ -148,6 +157,12 @@ def summarise(
         "spread_kg": _round(final.spread_kg, 1),
         "state": final.state,
         "reason": explain(stats, config, read["frames"]),
+        "reason_text": "; ".join(physical_reasons(stats, config)),
+        "sources": {name: r.source for name, r in stats.signals.items() if r.source is not None},
+        "reference_torque_sa": stats.reference_torque_sa,
+        "gearbox": stats.gearbox,
+        "conditions": dict(stats.conditions),
+        "warnings": list(stats.warnings),
     }
 
 
@@ -212,6 +227,7 @@ def read_truth(log_path: str | Path, t0: float | None) -> tuple[list[float], lis
 __all__ = [
     "Replay",
     "explain",
+    "physical_reasons",
     "read_truth",
     "replay_log",
     "run_replay",

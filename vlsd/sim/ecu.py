@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from vlsd.sim.truck import TruckState
 from vlsd.truck import TruckParams
 
+GEARBOXES = ("manual", "automated", "torque_converter")
+
 
 @dataclass(frozen=True)
 class SensorConfig:
@@ -28,14 +30,19 @@ class SensorConfig:
     vdc2_noise_mps2: float = 0.05
     accs_noise_mps2: float = 0.03
     accel_bias_sigma_mps2: float = 0.02  # per-run accelerometer offset
-    gearbox: str = "manual"  # "manual": CCVS1 clutch switch; "automated": switch not available
+    # "manual": CCVS1 clutch switch; "automated": switch not available, ETC1 driveline engaged;
+    # "torque_converter": no clutch switch, ETC1 torque converter lockup (SPN 573)
+    gearbox: str = "manual"
     vdc2: bool = True  # trucks without ESC send no VDC2
     accs: bool = True
     ec1_length: int = 40  # real engines send 34, 39 or 40 bytes
+    quirks: tuple[str, ...] = ()  # bus quirks of real trucks (vlsd.sim.traffic.QUIRKS)
 
     def __post_init__(self) -> None:
-        if self.gearbox not in ("manual", "automated"):
-            raise ValueError(f"Expected gearbox 'manual' or 'automated', but got {self.gearbox!r}.")
+        if self.gearbox not in GEARBOXES:
+            raise ValueError(
+                f"Expected gearbox one of {', '.join(GEARBOXES)}, but got {self.gearbox!r}."
+            )
         if self.ec1_length not in range(9, 41):
             raise ValueError(f"Expected an EC1 length of 9..40 bytes, but got {self.ec1_length}.")
 
@@ -126,9 +133,12 @@ class Ecus:
         p = self.params
         output_rpm = s.speed_mps / p.wheel_radius_m * p.final_drive * 60.0 / (2.0 * math.pi)
         engaged = s.clutch_engaged and not s.shifting
+        # A torque converter's lockup clutch closes from second gear on, once the launch is over.
+        locked = engaged and s.gear >= 2
+        tc = self.config.gearbox == "torque_converter"
         return {
             "driveline_engaged": 1.0 if engaged else 0.0,
-            "lockup_engaged": None,
+            "lockup_engaged": (1.0 if locked else 0.0) if tc else None,
             "shift_in_process": 1.0 if s.shifting else 0.0,
             "output_shaft_rpm": output_rpm,
             "clutch_slip_pct": 0.0 if engaged else 100.0,

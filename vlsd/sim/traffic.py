@@ -25,6 +25,20 @@ BRAKES = 0x0B  # brakes - system controller
 CAB = 0x17  # instrument cluster
 TACHOGRAPH = 0xEE
 BODY = 0x21
+CAB_CONTROLLER = 0x31  # a cab controller that sends CCVS1 and EEC2 too (the quirks below)
+
+# Quirks of real trucks' buses (SensorConfig.quirks; none by default):
+QUIRKS = {
+    # a second CCVS1 sender (0x31) every 100 ms with the speed "not available" and the brake
+    # switch filled in, while the engine's CCVS1 has the brake switch "not available"; neither
+    # sends the clutch switch
+    "cab_ccvs1": "CCVS1 also from 0x31: speed n/a there, brake switch n/a from the engine",
+    # the cab controller's CCVS1 (speed "not available") and none from the engine at all
+    "no_speed": "CCVS1 only from 0x31, with the speed not available",
+    # a second EEC2 sender (0x31) every 50 ms with the pedal "not available"
+    "two_eec2": "EEC2 also from 0x31, with the pedal not available",
+    "ccvs1_priority3": "CCVS1 sent at priority 3 (0x0CFEF1xx) instead of 6",
+}
 
 # The truck's ECUs and the NAMEs they claim with (function codes per J1939-81's table).
 ECU_NAMES = {
@@ -119,11 +133,43 @@ class Traffic:
                 every = max(1, period_ms // self.step_ms)
                 base = bytes(rng.randrange(256) for _ in range(8))
                 self.background.append((build_id(pgn, sa, prio), every, rng.randrange(every), base))
+        self.quirks = frozenset(ecus.config.quirks)
+        unknown = sorted(self.quirks - set(QUIRKS))
+        if unknown:
+            raise ValueError(f"Expected quirks among {', '.join(QUIRKS)}, but got {unknown}.")
+        self._cab_phase = rng.uniform(0.1, 0.6) * dt_s if self.quirks else 0.0
         self.ec1_every = round(EC1_PERIOD_S / dt_s)
         self.dm1_every = round(DM1_PERIOD_S / dt_s)
 
     def _jitter(self) -> float:
         return min(max(self.rng.gauss(0.0, 0.00015), -0.0009), 0.0009)
+
+    def _quirk_frames(
+        self, group: str, can_id: int, values: dict[str, float | None], t_s: float
+    ) -> list[Frame]:
+        """One CCVS1 or EEC2 as the quirks send it: the engine's (changed) and the cab's."""
+        q = self.quirks
+        encode = self.codec.encode
+        cab_t = t_s - self._cab_phase / 2 + self._jitter()
+        cab_id = self.codec.frame_id(group, CAB_CONTROLLER)
+        out: list[Frame] = []
+        if group == "EEC2":
+            out.append((t_s + self._jitter(), can_id, encode(group, values)))
+            if "two_eec2" in q:
+                out.append((cab_t, cab_id, encode(group, {**values, "pedal_pct": None})))
+            return out
+        if "ccvs1_priority3" in q:
+            can_id = can_id & ~(0x7 << 26) | (3 << 26)
+        cab = {**values, "speed_mps": None, "clutch_switch": None}
+        if "no_speed" in q:
+            return [(cab_t, cab_id, encode(group, cab))]
+        if "cab_ccvs1" in q:
+            engine = {**values, "brake_switch": None, "clutch_switch": None}
+            out.append((cab_t, cab_id, encode(group, cab)))
+            out.append((t_s + self._jitter(), can_id, encode(group, engine)))
+        else:
+            out.append((t_s + self._jitter(), can_id, encode(group, values)))
+        return out
 
     def address_claims(self) -> list[Frame]:
         """Each ECU claims its address at power-up, before any other traffic."""
@@ -142,6 +188,9 @@ class Traffic:
                 continue
             # CCVS1 (no producer of its own) also needs the parking brake
             values = self.ecus.ccvs1(state, parking_brake) if producer is None else producer(state)
+            if self.quirks and group in ("CCVS1", "EEC2"):
+                out.extend(self._quirk_frames(group, can_id, values, t_step + phase))
+                continue
             out.append((t_step + phase + self._jitter(), can_id, encode(group, values)))
         if k % self.ec1_every == 1:
             payload = encode("EC1", self.ecus.ec1())[: self.ecus.config.ec1_length]
