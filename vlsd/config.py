@@ -24,8 +24,8 @@ from vlsd.aggregate import ActivationRule, AggregateConfig
 from vlsd.errors import ConfigError
 from vlsd.j1939.name import SETTABLE_FIELDS, Name
 from vlsd.models import shipped
-from vlsd.pipeline.config import ACCEL_SOURCES, DEFAULT_ACCEL_SOURCE, PipelineConfig
-from vlsd.pipeline.core import SOURCE_GROUPS
+from vlsd.pipeline.config import ACCEL_SOURCES, DEFAULT_ACCEL_SOURCE, GEARBOXES, PipelineConfig
+from vlsd.pipeline.signals import SOURCE_GROUPS, SOURCE_SIGNALS
 
 DEFAULT_STATE_FILE = "/var/lib/vlsd/state.json"
 MAX_CONFIG_BYTES = 256 * 1024  # a configuration is a few kilobytes (systemd/vlsd.yaml: about 4)
@@ -68,7 +68,9 @@ class TruckConfig:
     accel_source: str = DEFAULT_ACCEL_SOURCE
     reference_torque_nm: float | None = None  # fallback until EC1 arrives
     curb_mass_kg: float = 6800.0
-    sources: dict[str, int] = field(default_factory=dict)  # group -> only this SA
+    # group or signal (or reference_torque) -> only this SA; a signal's own key wins
+    sources: dict[str, int] = field(default_factory=dict)
+    gearbox: str = "auto"  # the gate's driveline rule: manual, amt, torque_converter, auto
     calibration: str | None = None  # the truck's correction (vlsd calibrate -o FILE)
     calibrate_when_empty: bool = False  # fit it on the first empty trip after a marked stop
 
@@ -95,6 +97,7 @@ class DaemonConfig:
             top_gear=t.top_gear,
             reference_torque_nm=t.reference_torque_nm,
             sources=dict(t.sources),
+            gearbox=t.gearbox,
         )
 
     def aggregate_config(self) -> AggregateConfig:
@@ -254,10 +257,10 @@ def _name(sec: _Section) -> Name:
 def _sources(sec: _Section) -> dict[str, int]:
     out: dict[str, int] = {}
     for key in list(sec.data):
-        if key not in SOURCE_GROUPS:
+        if key not in SOURCE_GROUPS and key not in SOURCE_SIGNALS:
             raise ConfigError(
-                f"config: {sec.where}.{key}: expected one of {', '.join(SOURCE_GROUPS)}, "
-                f"but got an unknown group"
+                f"config: {sec.where}.{key}: expected a group ({', '.join(SOURCE_GROUPS)}) or "
+                f"a signal ({', '.join(SOURCE_SIGNALS)}), but got an unknown name"
             )
         out[str(key)] = sec.integer(str(key), 0, 0, 253)
     sec.done()
@@ -305,6 +308,7 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
         ),
         curb_mass_kg=t.real("curb_mass_kg", d_t.curb_mass_kg, 0.0, 642550.0, lo_open=True),
         sources=_sources(t.section("sources")),
+        gearbox=str(t.string("gearbox", TruckConfig.gearbox, GEARBOXES)),
         calibration=t.string("calibration", None, optional=True),
         calibrate_when_empty=t.boolean("calibrate_when_empty", False),
     )
@@ -436,7 +440,7 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 
 
 def config_keys() -> list[str]:
-    """Every key a configuration file may have, dotted (`truck.sources` takes group names)."""
+    """Every key a configuration file may have, dotted (`truck.sources`: groups, signals)."""
     keys: list[str] = []
     parse_config({}, keys)
     return keys

@@ -29,7 +29,8 @@ from vlsd.cli import COMMANDS, add_truck_option, require_extra
 from vlsd.errors import DataError, UsageError, check_writable
 from vlsd.logs import log_format
 from vlsd.model.file import read_metadata
-from vlsd.pipeline.config import ACCEL_SOURCES, PipelineConfig
+from vlsd.pipeline.config import ACCEL_SOURCES, GEARBOXES, PipelineConfig
+from vlsd.pipeline.signals import SOURCE_GROUPS, SOURCE_SIGNALS
 from vlsd.replay import Replay, read_truth, replay_log, window_record
 from vlsd.replay_plot import Trace, plot
 from vlsd.session import Session, WindowEstimate
@@ -71,6 +72,21 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         type=float,
         help="engine reference torque when the log holds no EC1",
     )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the daemon's configuration: its truck section's sources, gearbox and reference "
+        "torque apply",
+    )
+    p.add_argument(
+        "--source",
+        action="append",
+        default=[],
+        metavar="SIGNAL=SA",
+        help="read SIGNAL (or a whole group, or reference_torque) from this source address "
+        "only, e.g. speed_mps=0x00; repeatable",
+    )
+    p.add_argument("--gearbox", choices=GEARBOXES, help="the gate's driveline rule (auto)")
     p.set_defaults(func=_do_replay)
 
 
@@ -84,6 +100,39 @@ def _model_path(given: str | None) -> str:
             "installed; give --model PATH"
         )
     return str(path)
+
+
+def _truck_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """Sources, gearbox and reference torque from --config's truck section, then --source and
+    --gearbox over them."""
+    out: dict[str, Any] = {}
+    sources: dict[str, int] = {}
+    if args.config is not None:
+        from vlsd.config import load_config
+
+        truck = load_config(args.config).truck
+        sources.update(truck.sources)
+        out["gearbox"] = truck.gearbox
+        if args.reference_torque_nm is None and truck.reference_torque_nm is not None:
+            out["reference_torque_nm"] = truck.reference_torque_nm
+    for item in args.source:
+        name, _, sa = item.partition("=")
+        if name not in SOURCE_GROUPS and name not in SOURCE_SIGNALS:
+            raise UsageError(
+                f"--source: expected SIGNAL=SA with a signal ({', '.join(SOURCE_SIGNALS)}) or a "
+                f"group ({', '.join(SOURCE_GROUPS)}), but got {item!r}"
+            )
+        try:
+            address = int(sa, 0)
+        except ValueError:
+            address = -1
+        if not 0 <= address <= 253:
+            raise UsageError(f"--source: expected a source address 0..253, but got {item!r}")
+        sources[name] = address
+    out["sources"] = sources
+    if args.gearbox is not None:
+        out["gearbox"] = args.gearbox
+    return out
 
 
 def _text_line(estimate: WindowEstimate, published: Published, t0: float) -> str:
@@ -113,6 +162,7 @@ def _do_replay(args: argparse.Namespace) -> int:
         overrides: dict[str, Any] = {"reference_torque_nm": args.reference_torque_nm}
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source
+        overrides.update(_truck_settings(args))
         metadata = read_metadata(model_path)
         profile = load_profile(args.truck)
         check_model_profile(metadata, profile, f"model {model_path}")
@@ -214,6 +264,12 @@ def _print_summary(report: dict[str, Any], against_truth: str) -> None:
     if against_truth:
         lines.append(against_truth)
     lines.append(report["reason"])
+    if report.get("reason_text"):
+        lines.append("why: " + report["reason_text"])
+    if report.get("sources"):
+        lines.append(
+            "sources: " + ", ".join(f"{k} 0x{sa:02X}" for k, sa in report["sources"].items())
+        )
     print("\n".join(lines))
 
 

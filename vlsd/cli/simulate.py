@@ -18,6 +18,7 @@ from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import open_bus, play, supported_suffix, write_log
 from vlsd.sim.road import parse_road
 from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, Run, RunSpec
+from vlsd.sim.traffic import QUIRKS
 from vlsd.sim.truck import Truck
 from vlsd.sim.wind import parse_wind
 from vlsd.truck.profile import TruckProfile, load_profile
@@ -83,9 +84,16 @@ def _add_truck_options(p: argparse.ArgumentParser, scenario: str) -> None:
     p.add_argument("--background", action="store_true", help="add unrelated traffic")
     p.add_argument(
         "--gearbox",
-        choices=("manual", "automated"),
+        choices=("manual", "automated", "torque_converter"),
         default=None,
-        help="clutch switch in CCVS1 (manual) or none (automated); default: the profile's",
+        help="clutch switch in CCVS1 (manual), none (automated: ETC1 driveline engaged), or "
+        "a torque converter's lockup in ETC1 (torque_converter); default: the profile's",
+    )
+    p.add_argument(
+        "--quirks",
+        metavar="LIST",
+        default="",
+        help="bus quirks of real trucks, comma-separated: " + ", ".join(QUIRKS),
     )
     p.add_argument("--no-vdc2", action="store_true", help="a truck without ESC (no VDC2)")
     p.add_argument("--no-accs", action="store_true", help="no ACCS group")
@@ -158,12 +166,17 @@ def _parsed(flag: str, parse: Callable[[str, int], T], spec: str, seed: int) -> 
 
 def _spec(args: argparse.Namespace, truck: TruckProfile, mass_kg: float, seed: int) -> RunSpec:
     grade, wind_mps, wind = _road_and_wind(args, seed)
+    quirks = tuple(q for q in args.quirks.split(",") if q)
+    unknown = [q for q in quirks if q not in QUIRKS]
+    if unknown:
+        raise UsageError(f"--quirks: expected among {', '.join(QUIRKS)}, but got {unknown[0]}")
     try:
         sensors = SensorConfig(
             gearbox=args.gearbox or truck.gearbox,
             vdc2=not args.no_vdc2,
             accs=not args.no_accs,
             ec1_length=args.ec1_length,
+            quirks=quirks,
         )
     except ValueError as exc:
         raise UsageError(str(exc)) from None
