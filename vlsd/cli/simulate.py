@@ -215,6 +215,9 @@ def _do_simulate(args: argparse.Namespace) -> int:
         return _do_grid(args, truck)
     if args.mass_kg is None:
         raise UsageError("--mass-kg is required: expected the vehicle mass in kg, e.g. 9000")
+    mf4 = Path((args.output or "").lower().removesuffix(".gz")).suffix == ".mf4"
+    if mf4 and not args.interface:
+        require_extra("asammdf", f"writing {args.output} (MF4)")
     spec = _spec(args, truck, args.mass_kg, args.seed)
     run: Run
     if args.scenario == "cycle":
@@ -237,8 +240,6 @@ def _do_simulate(args: argparse.Namespace) -> int:
     if not args.output:
         raise UsageError("expected -o FILE.log or --interface/--channel for a bus")
     supported_suffix(args.output)
-    if Path(args.output.lower().removesuffix(".gz")).suffix == ".mf4":
-        require_extra("asammdf", f"writing {args.output} (MF4)")
     check_writable(args.output)
     n = write_log(args.output, run.frames(), run.truth, TRUTH_COLUMNS)
     print(f"wrote {n} frames to {args.output}", file=sys.stderr)
