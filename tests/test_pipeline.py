@@ -11,6 +11,7 @@ from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import build_id
 from vlsd.j1939.tp import bam_frames
 from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig, Window
+from vlsd.pipeline.signals import DerivedAccel
 
 CODEC = Codec.default()
 Values = dict[str, dict[str, float | None]]
@@ -201,3 +202,74 @@ def test_config_errors_are_one_line() -> None:
         PipelineConfig(accel_source="gps")
     with pytest.raises(ValueError, match="flag_only"):
         PipelineConfig(flag_only=("stale",))
+
+
+def _two_pass_slope(hist: list[tuple[float, float]]) -> float:
+    """The least-squares slope as the pipeline computed it before it kept running sums."""
+    n = len(hist)
+    mt = sum(t for t, _ in hist) / n
+    mv = sum(v for _, v in hist) / n
+    den = sum((t - mt) ** 2 for t, _ in hist)
+    return sum((t - mt) * (v - mv) for t, v in hist) / den
+
+
+def test_derived_acceleration_running_sums_equal_the_two_pass_slope() -> None:
+    """O(1) per frame, the same slope within 1e-9 over an hour of epoch-sized timestamps."""
+    rng = np.random.default_rng(3)
+    accel = DerivedAccel(1.0)
+    hist: list[tuple[float, float]] = []
+    t, v = 1.765e9, 20.0
+    worst = 0.0
+    for k in range(36_000):
+        t += 0.1 + rng.uniform(-0.001, 0.001) if k % 7 else 0.01  # bursts too
+        v += rng.normal(0.0, 0.05)
+        hist = [(ti, vi) for ti, vi in hist if ti >= t - 1.0] + [(t, v)]
+        got = accel.update(t, v)
+        if len(hist) >= 3 and t - hist[0][0] >= 0.6:
+            assert got is not None
+            worst = max(worst, abs(got - _two_pass_slope(hist)))
+        else:
+            assert got is None
+    assert worst < 1e-9
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -1.0, 2e10])
+def test_absurd_timestamps_are_counted_and_dropped(bad: float) -> None:
+    """One CCVS1 with a NaN (or absurd) time neither raises nor stops the estimation."""
+    frames = list(traffic(25.0))
+    ccvs1 = next(i for i, (_, cid, _) in enumerate(frames) if (cid >> 8) & 0xFFFF == 0xFEF1)
+    _, cid, data = frames[ccvs1]
+    p_ref, ws_ref = run(iter(frames))
+    frames[ccvs1] = (bad, cid, data)
+    p = Pipeline(PipelineConfig(accel_source="vdc2"))
+    first = p.feed(bad, cid, data)  # as the very first frame too
+    ws = first + [w for t, c, d in frames for w in p.feed(t, c, d)]
+    assert p.stats().events["bad_timestamp"] == 2
+    assert len(ws) == len(ws_ref) > 10
+
+
+def test_reference_torque_is_the_engines_and_refuses_changes_and_nonsense() -> None:
+    ec1 = CODEC.group("EC1").pgn
+
+    def ec1_from(sa: int, nm: float, t0: float) -> list[tuple[float, int, bytes]]:
+        return bam_frames(ec1, CODEC.encode("EC1", {"reference_torque_nm": nm}), sa, 6, t0, 0.001)
+
+    frames = list(traffic(30.0))  # the engine (0x00) sends EEC1 and EC1 with 1000 N*m
+    frames += ec1_from(0x31, 1200.0, 1005.0)  # a spoofer's EC1 from another address
+    frames += ec1_from(0x00, 1200.0, 1010.0)  # a later change from the engine's address
+    frames += ec1_from(0x00, 35175.0, 1015.0)  # no engine has this
+    frames.sort()
+    p, ws = run(iter(frames))
+    stats = p.stats()
+    assert stats.reference_torque_nm == 1000.0 and stats.reference_torque_sa == 0x00
+    assert stats.events["ec1_other_source"] == 1
+    assert stats.events["ec1_changed"] == 1
+    assert stats.events["ec1_implausible"] == 1
+    assert len(stats.warnings) == 3 and "35175" in stats.warnings[2]
+    assert ws and all(w.x[:, FEATURES.index("engine_torque_nm")].max() < 700 for w in ws)
+    p.new_load()  # a loading stop: the engine's next value is taken
+    for t, cid, data in ec1_from(0x00, 1200.0, 1031.0):
+        p.feed(t, cid, data)
+    assert p.stats().reference_torque_nm == 1200.0
+    p, _ = run(iter(frames), sources={"reference_torque": 0x31})
+    assert p.stats().reference_torque_nm == 1200.0
