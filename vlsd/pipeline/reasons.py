@@ -61,39 +61,48 @@ def _signal_sentence(
     return f"{words} ({group} from {_sas(report.valid_from)}) not received in time {share}"
 
 
+def _never(signals: Mapping[str, SignalReport], config: PipelineConfig) -> dict[str, str]:
+    """What the whole log never did, whichever condition a sample failed first: the sentences
+    for not_top_gear and speed_low when the highest gear or speed seen falls short."""
+    out: dict[str, str] = {}
+    gear = signals.get("current_gear")
+    if gear is not None and gear.peak is not None and round(gear.peak) < config.top_gear:
+        out["not_top_gear"] = f"never in top gear (highest gear seen: {round(gear.peak)})"
+    speed = signals.get("speed_mps")
+    if speed is not None and speed.peak is not None and speed.peak * 3.6 < config.min_speed_kmh:
+        out["speed_low"] = (
+            f"speed never reached {config.min_speed_kmh:.0f} km/h "
+            f"(highest {speed.peak * 3.6:.0f} km/h)"
+        )
+    return out
+
+
 def explain_conditions(
     conditions: Mapping[str, int],
     refused: int,
     signals: Mapping[str, SignalReport],
     config: PipelineConfig,
     gearbox: str | None = None,
-    top: int = 4,
+    top: int = 5,
 ) -> list[str]:
-    """The `top` most frequent failing conditions, each met by at least 1 % of the refused
-    samples (`refused`, also the base of the shares), as sentences."""
-    out: list[str] = []
+    """Why samples were refused, as at most `top` sentences: first what the log never did
+    (top gear, the lowest speed), then the failing conditions met by at least 1 % of the
+    refused samples (`refused`, also the base of the shares), most frequent first."""
+    never = _never(signals, config)
+    out = list(never.values())
     ranked = sorted(conditions.items(), key=lambda kv: (-kv[1], kv[0]))
-    for reason, n in [(r, n) for r, n in ranked if n >= 0.01 * refused][:top]:
+    for reason, n in ranked:
+        if len(out) >= top:
+            break
+        if n < 0.01 * refused or reason in never:
+            continue
         share = f"in {100.0 * n / refused:.0f} % of the refused samples" if refused else ""
-        gear = signals.get("current_gear")
-        speed = signals.get("speed_mps")
         if reason.startswith(("stale:", "invalid:")):
             out.append(_signal_sentence(reason, share, signals, config))
         elif reason == "not_top_gear":
-            peak = gear.peak if gear is not None else None
-            if peak is not None and round(peak) < config.top_gear:
-                out.append(f"never in top gear (highest gear seen: {round(peak)})")
-            else:
-                out.append(f"not in top gear ({config.top_gear}) {share}")
+            out.append(f"not in top gear ({config.top_gear}) {share}")
         elif reason == "speed_low":
-            peak = speed.peak if speed is not None else None
-            if peak is not None and peak * 3.6 < config.min_speed_kmh:
-                out.append(
-                    f"speed never reached {config.min_speed_kmh:.0f} km/h "
-                    f"(highest {peak * 3.6:.0f} km/h)"
-                )
-            else:
-                out.append(f"below {config.min_speed_kmh:.0f} km/h {share}")
+            out.append(f"below {config.min_speed_kmh:.0f} km/h {share}")
         elif reason == "speed_high":
             out.append(f"above {config.max_speed_kmh:.0f} km/h {share}")
         elif reason == "braking":
