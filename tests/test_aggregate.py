@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from vlsd.aggregate import ActivationRule, AggregateConfig, Aggregator
+from vlsd.aggregate import ActivationRule, AggregateConfig, Aggregator, mass_bounds
 from vlsd.pipeline import FEATURES
 
 # The thresholds these synthetic windows were built around (the shipped default is derived from
@@ -213,3 +213,30 @@ def test_short_stops_and_stops_without_parking_brake_keep_the_estimate() -> None
     assert agg.loading_stops == 0
     assert agg.current().state == "converged"
     assert agg.current().windows_used == 5
+
+
+def test_publishable_bounds_are_the_trained_and_the_trucks_range_with_a_margin() -> None:
+    assert mass_bounds((6800.0, 10800.0)) == pytest.approx((6120.0, 11880.0))
+    assert mass_bounds((6000.0, 14000.0), 6800.0, 11990.0) == pytest.approx((6120.0, 13189.0))
+    with pytest.raises(ValueError, match="Expected a mass range"):
+        mass_bounds((10800.0, 6800.0))
+
+
+def test_an_estimate_outside_the_bounds_is_refused_and_counted() -> None:
+    """Constant nonsense that passes the gate and converges below the curb mass (4,597 kg on
+    a 6,800 kg truck) is not published."""
+    agg = Aggregator(AggregateConfig(mass_bounds_kg=(6120.0, 11880.0)))
+    feed(agg, [4597.0] * 12, step_s=5.0)
+    assert agg.current().mass_kg is None
+    assert agg.refused["estimate_out_of_bounds"] > 0
+    feed(agg, [9000.0] * 40, t0_s=100.0, step_s=5.0)  # a real estimate then converges
+    assert agg.current().mass_kg == pytest.approx(9000.0)
+
+
+@pytest.mark.parametrize("held", [1e300, 4000.0])
+def test_a_held_value_outside_the_bounds_is_not_published(held: float) -> None:
+    agg = Aggregator(AggregateConfig(mass_bounds_kg=(6120.0, 11880.0)), held_mass_kg=held)
+    assert agg.current().mass_kg is None and agg.current().state == "no_estimate"
+    assert agg.refused["held_out_of_bounds"] == 1
+    inside = Aggregator(AggregateConfig(mass_bounds_kg=(6120.0, 11880.0)), held_mass_kg=9000.0)
+    assert inside.current().mass_kg == 9000.0

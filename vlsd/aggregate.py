@@ -25,6 +25,13 @@ distinct windows and a spread within `max_spread_pct` of the estimate. A held va
 last converged estimate from the state file, or the one before a loading stop) is published
 with state "held" until a new estimate converges. If a converged estimate later loses its
 convergence (the spread grows: the load changed unseen), its last converged value is held.
+
+Bounds. Only a mass a truck can have, and one the model was trained for, is published:
+`AggregateConfig.mass_bounds_kg`, by default (`mass_bounds`) the model's trained mass range
+intersected with the truck's curb..maximum mass and widened by MASS_MARGIN (10 %) each way, for
+the model's error at its range's ends. An estimate that converges outside them is refused and
+counted (`Aggregator.refused["estimate_out_of_bounds"]`), and so is a held value from the state
+file outside them (`"held_out_of_bounds"`): nothing is published instead.
 """
 
 from __future__ import annotations
@@ -43,6 +50,27 @@ _PEDAL = FEATURES.index("pedal_pct")
 _ACCEL = FEATURES.index("accel_mps2")
 
 STATES = ("no_estimate", "converging", "converged", "held")
+MASS_MARGIN = 0.10  # the published range: the trained and the truck's mass range, +- 10 %
+
+
+def mass_bounds(
+    trained_kg: tuple[float, float],
+    curb_mass_kg: float | None = None,
+    max_mass_kg: float | None = None,
+    margin: float = MASS_MARGIN,
+) -> tuple[float, float]:
+    """The masses that may be published: the model's trained range within the truck's
+    curb..maximum mass (where known), widened by `margin` each way."""
+    lo, hi = trained_kg
+    if curb_mass_kg is not None:
+        lo = max(lo, curb_mass_kg)
+    if max_mass_kg is not None:
+        hi = min(hi, max_mass_kg)
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise ValueError(f"Expected a mass range 0 < low <= high, but got {lo} and {hi}.")
+    return lo * (1.0 - margin), hi * (1.0 + margin)
+
+
 # The activation rule's per-window reasons, in the order of their VlsdMainRejection codes 9..12
 # (vlsd.publish); `ActivationRule.accepts` tests "invalid" first.
 ACTIVATION_REASONS = ("pedal_low", "accel_low", "pedal_released", "invalid")
@@ -102,6 +130,8 @@ class AggregateConfig:
     loading_stop_s: float = 60.0  # standstill with the parking brake set this long: new load
     standstill_mps: float = 0.3
     min_separation_s: float = 4.0  # windows ending this far apart count as distinct
+    # published only within these (kg); None: the session's default (`mass_bounds`)
+    mass_bounds_kg: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.min_windows < 1 or self.history < 1:
@@ -118,6 +148,9 @@ class AggregateConfig:
             )
         if self.min_separation_s < 0:
             raise ValueError(f"Expected min_separation_s >= 0, but got {self.min_separation_s}.")
+        bounds = self.mass_bounds_kg
+        if bounds is not None and not (0 < bounds[0] <= bounds[1] < math.inf):
+            raise ValueError(f"Expected mass bounds 0 < low <= high in kg, but got {bounds}.")
 
 
 @dataclass
@@ -141,6 +174,10 @@ class Aggregator:
         self.config = config or AggregateConfig()
         if held_mass_kg is not None and not (math.isfinite(held_mass_kg) and held_mass_kg > 0):
             raise ValueError(f"Expected a positive held mass in kg, but got {held_mass_kg}.")
+        self.refused: Counter[str] = Counter()  # masses not published: out of bounds
+        if held_mass_kg is not None and not self._within(held_mass_kg):
+            self.refused["held_out_of_bounds"] += 1
+            held_mass_kg = None
         self.held_mass_kg = held_mass_kg
         self.rejections: Counter[str] = Counter()  # activation reasons, over all estimates
         self.windows_seen = 0
@@ -178,7 +215,13 @@ class Aggregator:
         estimate, spread, distinct = self._combine()
         if self._meets_rule(estimate, spread, distinct):
             self._converged_kg, self._converged_spread_kg = estimate, spread
+        elif self._converges(estimate, spread, distinct):
+            self.refused["estimate_out_of_bounds"] += 1
         return True
+
+    def _within(self, mass_kg: float) -> bool:
+        bounds = self.config.mass_bounds_kg
+        return bounds is None or bounds[0] <= mass_kg <= bounds[1]
 
     def observe(self, t_s: float, speed_mps: float | None, parking_brake: float | None) -> None:
         """Held speed and parking brake at t_s (None: not known); detects loading stops."""
@@ -230,11 +273,15 @@ class Aggregator:
                 last = t_end_s
         return median, spread, distinct
 
-    def _meets_rule(self, estimate: float | None, spread: float | None, distinct: int) -> bool:
+    def _converges(self, estimate: float | None, spread: float | None, distinct: int) -> bool:
         if estimate is None or spread is None or estimate <= 0:
             return False
         cfg = self.config
         return distinct >= cfg.min_windows and spread <= cfg.max_spread_pct / 100.0 * estimate
+
+    def _meets_rule(self, estimate: float | None, spread: float | None, distinct: int) -> bool:
+        """Converged, and within the bounds: publishable."""
+        return self._converges(estimate, spread, distinct) and self._within(float(estimate or 0))
 
     def current(self) -> Published:
         estimate, spread, distinct = self._combine()
@@ -260,9 +307,11 @@ class Aggregator:
 
 __all__ = [
     "ACTIVATION_REASONS",
+    "MASS_MARGIN",
     "ActivationRule",
     "AggregateConfig",
     "Aggregator",
     "Published",
     "STATES",
+    "mass_bounds",
 ]

@@ -163,6 +163,7 @@ def summarise(
         "gearbox": stats.gearbox,
         "conditions": dict(stats.conditions),
         "warnings": list(stats.warnings),
+        "mass_refused": dict(stats.mass_refused),
     }
 
 

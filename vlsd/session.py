@@ -9,13 +9,13 @@ from __future__ import annotations
 import json
 from collections import Counter
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 import can
 
-from vlsd.aggregate import AggregateConfig, Aggregator, Published
+from vlsd.aggregate import AggregateConfig, Aggregator, Published, mass_bounds
 from vlsd.calibration import Calibration
 from vlsd.errors import DataError
 from vlsd.model import LstmModel, load_model
@@ -86,13 +86,30 @@ class SessionStats:
     reference_torque_sa: int | None = None  # the EC1 sender in use
     gearbox: str | None = None  # the gate's driveline rule in use at the latest frame
     warnings: tuple[str, ...] = ()  # refused inputs, one sentence per kind, in order
+    # masses not published: an estimate or a held value outside the publishable bounds
+    mass_refused: Counter[str] = field(default_factory=Counter)
+    mass_bounds_kg: tuple[float, float] | None = None  # what may be published
 
     def to_dict(self) -> dict[str, Any]:
         """The summary as JSON-ready values (replay's summary line is built from it)."""
         out = asdict(self)
-        for key in ("rejections", "activation_rejections", "events", "transport", "conditions"):
+        counts = ("rejections", "activation_rejections", "events", "transport", "conditions")
+        for key in (*counts, "mass_refused"):
             out[key] = dict(out[key])
         return out
+
+
+def model_mass_bounds(model: LstmModel) -> tuple[float, float] | None:
+    """The publishable masses for a model: its trained range within its truck's curb mass,
+    +- 10 % (vlsd.aggregate.mass_bounds); None for a model file that does not say."""
+    trained = model.metadata.get("mass_range_kg")
+    if not (isinstance(trained, (list, tuple)) and len(trained) == 2):
+        return None
+    curb = (model.metadata.get("truck") or {}).get("curb_mass_kg")
+    try:
+        return mass_bounds((float(trained[0]), float(trained[1])), curb)
+    except (TypeError, ValueError):
+        return None
 
 
 class Session:
@@ -112,7 +129,10 @@ class Session:
         self.calibration = calibration  # the truck's correction (vlsd.calibration), if any
         self.config = config
         self._pipeline = Pipeline(config)
-        self._aggregator = Aggregator(aggregate_config or AggregateConfig(), held_mass_kg)
+        aggregate = aggregate_config or AggregateConfig()
+        if aggregate.mass_bounds_kg is None:
+            aggregate = replace(aggregate, mass_bounds_kg=model_mass_bounds(model))
+        self._aggregator = Aggregator(aggregate, held_mass_kg)
         self._messages = 0
         self._not_fed: Counter[str] = Counter()  # error frames, 11-bit or remote frames
         self._observe_dt = 1.0 / config.sample_rate_hz
@@ -195,8 +215,17 @@ class Session:
             activation_rejections=Counter(dict(by_count)),
             loading_stops=agg.loading_stops,
             published=agg.current(),
+            mass_refused=Counter(agg.refused),
+            mass_bounds_kg=agg.config.mass_bounds_kg,
             **counts,
         )
 
 
-__all__ = ["Session", "SessionStats", "WindowEstimate", "check_model", "metadata_mismatch"]
+__all__ = [
+    "Session",
+    "SessionStats",
+    "WindowEstimate",
+    "check_model",
+    "metadata_mismatch",
+    "model_mass_bounds",
+]
