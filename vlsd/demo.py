@@ -24,7 +24,7 @@ from vlsd.daemon import Daemon
 from vlsd.errors import DataError, UsageError
 from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import DEFAULT_ACCEL_SOURCE
-from vlsd.replay import explain
+from vlsd.replay import explain, physical_reasons
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import CycleRun, RunSpec
@@ -98,7 +98,8 @@ class Demo:
         return None if self._daemon is None else self._daemon.published
 
     def reason(self) -> str:
-        """Why there is, or is not, an estimate so far: the sentence `vlsd replay` ends with."""
+        """Why there is no estimate so far, in words (the first two of `vlsd replay`'s "why"
+        sentences: what the drive has not done yet), else the summary's sentence."""
         session = None if self._daemon is None else self._daemon.session
         if session is None:
             return ""
@@ -106,7 +107,8 @@ class Demo:
             stats = session.stats()
         except RuntimeError:  # a counter grew while the daemon's thread fed a frame: next time
             return ""
-        return explain(stats, session.config)
+        words = physical_reasons(stats, session.config)
+        return "; ".join(words[:2]) if words else explain(stats, session.config)
 
     def start(self) -> None:
         """Start the daemon on the virtual bus; return once it is ready (or raise its error)."""

@@ -126,7 +126,8 @@ def _no_estimate(plt: Any, report: Replay, trace: Trace) -> Any:
     ax.legend(
         lines[0] + gear_lines[0], lines[1] + gear_lines[1], loc="upper left", fontsize="small"
     )
-    title = f"vlsd replay: {Path(report.file).name}: {report.reason}"
+    why = (report.summary or {}).get("reason_text")
+    title = f"vlsd replay: {Path(report.file).name}: {report.reason}" + (f"; {why}" if why else "")
     ax.set_title("\n".join(textwrap.wrap(title, 110)), fontsize="small", loc="left")
     ax.grid(alpha=0.3)
     return fig
