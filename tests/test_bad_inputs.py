@@ -1,6 +1,7 @@
 """Every bad input, one row each: what is given, the exit code, the message's key words, and the
-files that must come out untouched. Each row runs the real command (`python -m vlsd`), whose
-standard error must never hold a traceback."""
+files that must come out untouched (or never be created). Each row runs the real command
+(`python -m vlsd`, with an optional extra made unimportable where the row says so), whose standard
+error must never hold a traceback."""
 
 from __future__ import annotations
 
