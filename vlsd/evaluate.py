@@ -28,6 +28,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+import can
 import numpy as np
 
 from vlsd.dataset import road_and_wind_spec
@@ -35,6 +36,7 @@ from vlsd.model.runtime import LstmModel
 from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.progress import Progress
 from vlsd.rls import RlsMassEstimator, RlsMassGradeEstimator
+from vlsd.session import Session
 from vlsd.sim.cycle import TEST_WINDOWS
 from vlsd.sim.scenario import CycleRun
 from vlsd.truck import REFERENCE_TRUCK
@@ -125,10 +127,6 @@ def condition_cycle(
 ) -> CycleResult:
     """One simulated test cycle under `condition`: the T1-T6 windows cut by a pipeline of each
     of `configs`, and the published estimate of each of `published` through a `Session`."""
-    import can
-
-    from vlsd.session import Session
-
     road_seed = seed + ROAD_SEED_OFFSET
     road, wind = condition.specs(road_seed)
     spec = road_and_wind_spec(mass_kg, seed, road, wind, road_seed)
@@ -165,12 +163,9 @@ def condition_cycle(
     return result
 
 
-def _note(run: PublishedRun, session: object, mass_kg: float | None, t_s: float) -> None:
+def _note(run: PublishedRun, session: Session, mass_kg: float | None, t_s: float) -> None:
     if mass_kg is None:
         return
-    from vlsd.session import Session
-
-    assert isinstance(session, Session)
     if run.first_s is None:
         run.first_s = round(t_s, 1)
         run.first_gated_s = round(
