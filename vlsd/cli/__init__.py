@@ -162,7 +162,9 @@ def _main(argv: list[str] | None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    logging.getLogger("matplotlib").setLevel(logging.WARNING)  # its INFO is about fonts, axes
+    # libraries' INFO (matplotlib's fonts and axes, numexpr's thread count) is noise to the user
+    for library in ("matplotlib", "numexpr"):
+        logging.getLogger(library).setLevel(logging.WARNING)
     try:
         return int(args.func(args) or 0)
     except VlsdError as exc:
