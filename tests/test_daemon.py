@@ -39,6 +39,7 @@ from vlsd.j1939.ids import (
     build_id,
     parse_id,
 )
+from vlsd.j1939.tp import BamReassembler
 from vlsd.publish import PGN_CVW, PGN_VLSD_STATUS
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.output import to_message
@@ -424,6 +425,21 @@ class ScriptedBus(can.BusABC):
         ]
 
 
+def dm1_payloads(bus: ScriptedBus, since_s: float = 0.0) -> list[bytes]:
+    """The DM1 payloads the daemon sent: single frames, and BAMs reassembled."""
+    bam = BamReassembler()
+    out = []
+    for t, m in bus.sent:
+        if t < since_s:
+            continue
+        if parse_id(m.arbitration_id).pgn == PGN_DM1:
+            out.append(bytes(m.data))
+        done = bam.feed(m.arbitration_id, bytes(m.data), t)
+        if done is not None and done.pgn == PGN_DM1:
+            out.append(done.payload)
+    return out
+
+
 def run_scripted(
     model: Path, tmp_path: Path, bus: ScriptedBus, **extra: Any
 ) -> tuple[Daemon, ScriptedBus]:
@@ -455,7 +471,11 @@ def test_cvw_and_status_keep_their_periods_under_a_request_flood(
     daemon, bus = run_scripted(model_path, tmp_path, ScriptedBus(frames, end_s=10.6))
     window = [(t, m) for t, m in bus.sent if 0.5 <= t < 10.5]
     count = Counter(parse_id(m.arbitration_id).pgn for _, m in window)
-    assert count[PGN_CVW] == 10 and count[PGN_VLSD_STATUS] == 10 and count[PGN_DM1] == 10
+    dm1_bams = [
+        m for _, m in window if parse_id(m.arbitration_id).pgn == 0xEC00 and m.data[0] == 0x20
+    ]
+    assert count[PGN_CVW] == 10 and count[PGN_VLSD_STATUS] == 10
+    assert count[PGN_DM1] + len(dm1_bams) == 10  # one frame, or a BAM when several codes
     assert 0 < count[PGN_ACK] <= 5 + 20 * 10  # NACKs within the answers' budget
     node = daemon.node
     assert node is not None and node.counters["requests"] == 10 * rate_hz
@@ -518,11 +538,15 @@ def test_dm1_rts_abort_other_mass_and_bus_errors(
         )
     abort = [m for _, m in bus.of_pgn(0xEC00) if parse_id(m.arbitration_id).da == TESTER_SA]
     assert [bytes(m.data) for m in abort] == [bytes((0xFF, 1, 0xFF, 0xFF, 0xFF, 0xE3, 0xFE, 0))]
-    dm1 = bus.of_pgn(PGN_DM1)
-    assert len([t for t, _ in dm1 if t < 5.0]) >= 5  # 1 s period plus the answered request
-    # no truck on the bus: its inputs are missing (or nothing evaluated yet); never an error
-    lamp, dtcs = parse_dm1(bytes(dm1[0][1].data))
-    assert lamp == 0 and all(d.spn < 520192 for d in dtcs)
+    dm1 = dm1_payloads(bus)
+    assert len(dm1) >= 4  # every second (a request while a BAM goes out waits for the next)
+    # no truck on the bus: inputs not received (FMI 9), none of our own faults
+    lamp, dtcs = parse_dm1(dm1[0])
+    assert lamp == 0 and {(d.spn, d.fmi) for d in dtcs} == {
+        (spn, 9) for spn in (84, 190, 513, 91, 597, 523)
+    }
+    lamp, dtcs = parse_dm1(dm1[-1])  # frames arrived (not the truck's): what the gate refused
+    assert lamp == 0 and (84, 9) in {(d.spn, d.fmi) for d in dtcs}
     assert daemon.published is not None and daemon.published.mass_kg is None
     assert daemon.other_diff_pct is None  # no mass of ours: nothing to compare
     warnings = [r.getMessage() for r in caplog.records if "CAN controller" in r.getMessage()]
@@ -557,11 +581,11 @@ def test_another_nodes_mass_is_compared_not_taken_and_own_faults_light_the_amber
     assert {c["gross_combination_weight_kg"] for c in ours} == {9000.0}  # never theirs
     status = decode(bus.of_pgn(PGN_VLSD_STATUS, since_s=2.5)[-1][1])
     assert status["other_mass_diff_pct"] == -18.0  # (9000 - 11000) / 11000, 1 %/bit
-    lamp, dtcs = parse_dm1(bytes(bus.of_pgn(PGN_DM1, since_s=2.5)[-1][1].data))
+    lamp, dtcs = parse_dm1(dm1_payloads(bus, since_s=2.5)[-1])
     assert (520196, 2) in {(d.spn, d.fmi) for d in dtcs}
     assert lamp == 0x04  # amber: our own fault (a mass that disagrees)
 
     state.write_text("{not json")  # set aside at start: the state-file fault
     _, bus = run_scripted(model_path, tmp_path, ScriptedBus([], end_s=2.5), state_file=str(state))
-    lamp, dtcs = parse_dm1(bytes(bus.of_pgn(PGN_DM1)[-1][1].data))
+    lamp, dtcs = parse_dm1(dm1_payloads(bus)[-1])
     assert (520193, 31) in {(d.spn, d.fmi) for d in dtcs} and lamp == 0x04

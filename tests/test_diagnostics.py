@@ -65,3 +65,8 @@ def test_other_mass_from_cvw_or_summed_vw_axles_goes_stale() -> None:
     assert m.mass_kg(40.0) is None  # both older than 30 s
     assert difference_pct(9000.0, 10000.0) == pytest.approx(-10.0)
     assert difference_pct(None, 10000.0) is None
+
+
+def test_no_truck_data_at_all_reports_every_input_not_received() -> None:
+    dtcs = Diagnostics("wheel", tolerance_pct=10.0).update(1.0, {}, 0, None, nothing_received=True)
+    assert {(d.spn, d.fmi) for d in dtcs} == {(s, 9) for s in (84, 190, 513, 91, 597, 523)}

@@ -55,13 +55,15 @@ from vlsd.model import load_model
 from vlsd.pipeline.core import groups_read
 from vlsd.publish import (
     PGN_CVW,
+    PGN_VLSD_SOURCES,
     PGN_VLSD_STATUS,
     REJECTION_NOT_AVAILABLE,
     cvw_payload,
     published_status,
     rejection_between,
+    sources_payload,
 )
-from vlsd.session import Session, SessionStats, metadata_mismatch
+from vlsd.session import Session, SessionStats, metadata_mismatch, physical_reasons
 from vlsd.statefile import held_mass_kg, load_state, save_state, state_from_published
 from vlsd.systemd import Notifier
 from vlsd.truck.profile import check_model_profile, load_profile
@@ -193,6 +195,8 @@ class Daemon:
         self._saved_this_run = False
         self._send_failing_since: float | None = None
         self._torque_checked = False
+        self._warned = 0  # the pipeline's warnings logged so far
+        self._why = ""  # the reasons in words last logged
         self._status_stats: SessionStats | None = None  # at the last status frame
         self._empty_watch: EmptyTripWatch | None = None  # truck.calibrate_when_empty
         self._rejection = REJECTION_NOT_AVAILABLE
@@ -310,7 +314,11 @@ class Daemon:
             PRIORITY_STATUS,
             self.config.status_period_s,
         )
-        node.add_group(PGN_DM1, dm1_payload([]), PRIORITY_DM1, DM1_PERIOD_S)
+        no_sources = Codec.default().encode("VLSD_SOURCES", {})
+        node.add_group(PGN_VLSD_SOURCES, no_sources, PRIORITY_STATUS, self.config.status_period_s)
+        nothing_yet = self.diagnostics.update(self.clock(), {}, 0, None, nothing_received=True)
+        dm1 = dm1_payload(nothing_yet, amber=self.diagnostics.amber())
+        node.add_group(PGN_DM1, dm1, PRIORITY_DM1, DM1_PERIOD_S)
         return node
 
     # -- the loop
@@ -434,8 +442,10 @@ class Daemon:
         kernel's drop count, the comparison with another node's mass."""
         stats = session.stats()
         rejections = Counter(stats.rejections)
+        frames_before = 0
         if self._dm1_stats is not None:
             rejections -= Counter(self._dm1_stats.rejections)
+            frames_before = self._dm1_stats.frames
         self._dm1_stats = stats
         exceptions = self.stats.frame_exceptions - self._dm1_exceptions
         self._dm1_exceptions = self.stats.frame_exceptions
@@ -443,7 +453,9 @@ class Daemon:
         other = self.other_mass.mass_kg(now)
         ours = self.published.mass_kg if self.published is not None else None
         self.other_diff_pct = difference_pct(ours, None if other is None else other[1])
-        dtcs = self.diagnostics.update(now, rejections, exceptions, self.other_diff_pct)
+        dtcs = self.diagnostics.update(
+            now, rejections, exceptions, self.other_diff_pct, stats.frames == frames_before
+        )
         node.set_data(PGN_DM1, dm1_payload(dtcs, amber=self.diagnostics.amber()))
 
     def _read_drops(self, now: float) -> None:
@@ -545,6 +557,19 @@ class Daemon:
         self._check_reference_torque(stats)
         if self.published is not None:
             node.set_data(PGN_VLSD_STATUS, self._status_data(self.published))
+        node.set_data(PGN_VLSD_SOURCES, sources_payload(stats))
+        self._log_inputs(stats, session)
+
+    def _log_inputs(self, stats: SessionStats, session: Session) -> None:
+        """Refused inputs (once per kind) and, while nothing is published, why, in words
+        (when the first reason changes)."""
+        for warning in stats.warnings[self._warned :]:
+            log.warning("%s", warning)
+        self._warned = len(stats.warnings)
+        why = physical_reasons(stats, session.config)
+        if why and why[0] != self._why:
+            log.info("no estimate yet: %s", "; ".join(why))
+        self._why = why[0] if why else ""
 
     def _status_data(self, p: Published) -> bytes:
         return published_status(p, self._rejection, other_mass_diff_pct=self.other_diff_pct)

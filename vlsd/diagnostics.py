@@ -17,7 +17,8 @@ The codes vlsd sets:
   ACCS, 84 from wheel speed; 544 reference torque) with FMI 9, abnormal update rate, when the
   gate refused samples in the last second because it was not received in time (`stale:`, or no
   reference torque), or FMI 19, received network data in error, when every sender sent it "not
-  available" or in error (`invalid:`).
+  available" or in error (`invalid:`). With no truck data at all in the last second, every
+  input is reported with FMI 9.
 - 520192 FMI 31 (condition exists): a frame raised in the estimator in the last second.
 - 520193 FMI 31: the state file could not be read (set aside) or saved; cleared by a good save.
 - 520194 FMI 31: the address was lost (Cannot Claim). DM1 cannot go out without an address, so
@@ -178,10 +179,14 @@ class Diagnostics:
         rejections: Mapping[str, int],
         estimator_faults: int,
         difference: float | None,
+        nothing_received: bool = False,
     ) -> list[Dtc]:
         """The active codes now, given the gate's rejections and the estimator's exceptions
-        since the last update and the difference to another node's mass."""
+        since the last update, the difference to another node's mass, and whether no truck
+        data arrived at all since the last update."""
         active: dict[tuple[int, int], None] = {}
+        if nothing_received:
+            rejections = {f"stale:{signal}": 1 for signal in self._input_spns}
         for reason, n in rejections.items():
             if n <= 0:
                 continue
