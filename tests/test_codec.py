@@ -31,7 +31,7 @@ def test_dbc_loads_strict_with_j1939_attributes() -> None:
         assert m.cycle_time and m.cycle_time > 0
         assert m.frame_id & 0xFF == 0xFE  # SA stored as 0xFE: we match on PGN
         for sig in m.signals:
-            if m.name != "VLSD_STATUS":
+            if not m.name.startswith("VLSD_"):  # our proprietary groups have no SPNs
                 assert sig.spn, f"{m.name}.{sig.name} has no SPN"
     assert db.get_message_by_name("EC1").length == 40
     assert db.get_message_by_name("VLSD_STATUS").frame_id >> 8 & 0x3FFFF == 0xFF50

@@ -23,6 +23,7 @@ if TYPE_CHECKING:  # the session uses this module's tables, not the other way ro
 
 PGN_CVW = Codec.default().group("CVW").pgn  # Combination Vehicle Weight, 65136
 PGN_VLSD_STATUS = Codec.default().group("VLSD_STATUS").pgn  # ours, Proprietary B
+PGN_VLSD_SOURCES = Codec.default().group("VLSD_SOURCES").pgn  # ours, Proprietary B: who sends what
 
 STATE_CODES: Mapping[str, int] = {state: code for code, state in enumerate(STATES)}
 
@@ -147,8 +148,25 @@ def published_status(
     )
 
 
+def sources_payload(stats: SessionStats, codec: Codec | None = None) -> bytes:
+    """VLSD_SOURCES: the source address each input signal is read from (the one it is locked
+    to), and the reference torque's EC1 sender; "not available" (0xFF) where none yet."""
+    codec = codec or Codec.default()
+    group = codec.group("VLSD_SOURCES")
+    values: dict[str, float | None] = {}
+    for name in (f.feature for f in group.fields):
+        if name == "reference_torque":
+            sa = stats.reference_torque_sa
+        else:
+            report = stats.signals.get(name)
+            sa = report.source if report is not None else None
+        values[name] = None if sa is None else float(sa)
+    return codec.encode("VLSD_SOURCES", values)
+
+
 __all__ = [
     "PGN_CVW",
+    "PGN_VLSD_SOURCES",
     "PGN_VLSD_STATUS",
     "REJECTION_CODES",
     "REJECTION_NOT_AVAILABLE",
@@ -160,5 +178,6 @@ __all__ = [
     "published_status",
     "rejection_between",
     "rejection_code",
+    "sources_payload",
     "status_payload",
 ]

@@ -20,8 +20,7 @@ import can
 from vlsd.aggregate import Published
 from vlsd.logs import log_format, read_log
 from vlsd.pipeline.config import PipelineConfig
-from vlsd.pipeline.reasons import explain_conditions
-from vlsd.session import Session, SessionStats, WindowEstimate
+from vlsd.session import Session, SessionStats, WindowEstimate, physical_reasons
 
 
 def _round(value: float | None, digits: int) -> float | None:
@@ -91,14 +90,6 @@ def explain(stats: SessionStats, config: PipelineConfig, frames: int | None = No
     elif top == "no_reference_torque":
         text += " (no EC1 reference torque: give --reference-torque-nm)"
     return text
-
-
-def physical_reasons(stats: SessionStats, config: PipelineConfig) -> list[str]:
-    """Why samples were refused, as sentences (empty when an estimate is published)."""
-    if stats.published.mass_kg is not None:
-        return []
-    refused = sum(stats.rejections.values())
-    return explain_conditions(stats.conditions, refused, stats.signals, config, stats.gearbox)
 
 
 @dataclass

@@ -21,6 +21,7 @@ from vlsd.errors import DataError
 from vlsd.model import LstmModel, load_model
 from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.pipeline.core import usable_time
+from vlsd.pipeline.reasons import explain_conditions
 from vlsd.pipeline.signals import SignalReport
 
 
@@ -97,6 +98,15 @@ class SessionStats:
         for key in (*counts, "mass_refused"):
             out[key] = dict(out[key])
         return out
+
+
+def physical_reasons(stats: SessionStats, config: PipelineConfig) -> list[str]:
+    """Why samples were refused, as sentences (empty when an estimate is published): replay's
+    summary and the daemon's log say it."""
+    if stats.published.mass_kg is not None:
+        return []
+    refused = sum(stats.rejections.values())
+    return explain_conditions(stats.conditions, refused, stats.signals, config, stats.gearbox)
 
 
 def model_mass_bounds(model: LstmModel) -> tuple[float, float] | None:
@@ -228,4 +238,5 @@ __all__ = [
     "check_model",
     "metadata_mismatch",
     "model_mass_bounds",
+    "physical_reasons",
 ]

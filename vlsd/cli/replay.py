@@ -263,13 +263,13 @@ def _print_summary(report: dict[str, Any], against_truth: str) -> None:
     )
     if against_truth:
         lines.append(against_truth)
-    lines.append(report["reason"])
-    if report.get("reason_text"):
-        lines.append("why: " + report["reason_text"])
     if report.get("sources"):
         lines.append(
             "sources: " + ", ".join(f"{k} 0x{sa:02X}" for k, sa in report["sources"].items())
         )
+    lines.append(report["reason"])
+    if report.get("reason_text"):
+        lines.append("why: " + report["reason_text"])
     print("\n".join(lines))
 
 

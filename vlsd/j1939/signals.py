@@ -67,6 +67,16 @@ SIGNAL_NAMES: dict[str, dict[str, tuple[str, float]]] = {
         "TrailerWeight": ("trailer_weight_kg", 1.0),
         "CargoWeight": ("cargo_weight_kg", 1.0),
     },
+    "VLSD_SOURCES": {
+        "VlsdSrcSpeed": ("speed_mps", 1.0),
+        "VlsdSrcAccel": ("accel_mps2", 1.0),
+        "VlsdSrcEngineSpeed": ("engine_speed_rpm", 1.0),
+        "VlsdSrcTorque": ("actual_torque_pct", 1.0),
+        "VlsdSrcPedal": ("pedal_pct", 1.0),
+        "VlsdSrcBrake": ("brake_switch", 1.0),
+        "VlsdSrcGear": ("current_gear", 1.0),
+        "VlsdSrcRefTorque": ("reference_torque", 1.0),
+    },
     "VLSD_STATUS": {
         "VlsdState": ("state", 1.0),
         "VlsdMainRejection": ("main_rejection", 1.0),
