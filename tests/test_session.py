@@ -143,3 +143,16 @@ def test_held_mass_is_published_until_convergence(
     assert session.current().state == "held" and session.current().mass_kg == 8123.0
     states = [p.state for msg in drive for _, p in session.feed(msg)]
     assert states == ["held"] * 20 + ["converged"]
+
+
+def test_a_held_mass_outside_what_may_be_published_is_not_published() -> None:
+    """A state file holding 1e300 kg (CVW saturated at 642,550 kg before): refused, counted."""
+    from vlsd import models
+    from vlsd.model import load_model
+
+    model = load_model(str(models.shipped()))
+    session = Session(model, PipelineConfig.for_model(model.metadata), held_mass_kg=1e300)
+    stats = session.stats()
+    assert stats.published.mass_kg is None
+    assert stats.mass_refused["held_out_of_bounds"] == 1
+    assert stats.mass_bounds_kg == pytest.approx((6120.0, 11880.0))  # 6,800-10,800 kg +- 10 %

@@ -4,14 +4,18 @@ sender that gives it, on simulated traffic with real trucks' quirks; `truck.sour
 from __future__ import annotations
 
 import json
+from collections import Counter
 
 import pytest
 from sim_drives import pulls, session_after
 
+from vlsd.aggregate import Published
 from vlsd.cli import main
 from vlsd.config import ConfigError, parse_config
 from vlsd.j1939.codec import Codec
 from vlsd.pipeline import Pipeline, PipelineConfig
+from vlsd.publish import sources_payload
+from vlsd.session import SessionStats
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.traffic import CAB_CONTROLLER, ENGINE
 
@@ -104,3 +108,20 @@ def test_replay_takes_sources_and_says_who_supplies_each_signal(tmp_path, quirky
     assert "brake switch not available from any sender (CCVS1 from 0x00)" in summary["reason_text"]
     assert main(["replay", str(log), "--source", "speed=1"]) != 0
     assert "--source: expected SIGNAL=SA" in capsys.readouterr().err
+
+
+def test_vlsd_sources_says_on_the_bus_who_supplies_each_signal(quirky) -> None:
+    stats = session_after(quirky).stats()
+    decoded = CODEC.decode_payload(CODEC.group("VLSD_SOURCES"), sources_payload(stats))
+    assert decoded["speed_mps"] == ENGINE
+    assert decoded["brake_switch"] == CAB_CONTROLLER
+    assert decoded["current_gear"] == 0x03
+    assert decoded["reference_torque"] == ENGINE
+    nothing = CODEC.decode_payload(CODEC.group("VLSD_SOURCES"), sources_payload(SessionStats(
+        messages=0, frames=0, samples_accepted=0, windows=0, windows_used=0, hop_len=10,
+        rejections=Counter(), activation_rejections=Counter(), events=Counter(),
+        transport=Counter(), loading_stops=0, reference_torque_nm=None,
+        reference_torque_source="none", last_t_s=None,
+        published=Published(None, None, 0, "no_estimate", None, None),
+    )))  # fmt: skip
+    assert set(nothing.values()) == {None}  # "not available" before any frame
