@@ -273,3 +273,18 @@ def test_reference_torque_is_the_engines_and_refuses_changes_and_nonsense() -> N
     assert p.stats().reference_torque_nm == 1200.0
     p, _ = run(iter(frames), sources={"reference_torque": 0x31})
     assert p.stats().reference_torque_nm == 1200.0
+
+
+def test_acceleration_inconsistent_with_the_change_of_speed_is_refused() -> None:
+    """A VDC2 saying 3 m/s^2 while the wheel speed holds 22 m/s is not the truck's."""
+    p, ws = run(traffic(15.0, with_values({"VDC2": {"accel_mps2": 3.0}})))
+    assert not ws and p.stats().rejections["implausible:accel_mps2"] > 100
+    p, ws = run(traffic(15.0, with_values({"VDC2": {"accel_mps2": 0.8}})))  # a 8 % grade's
+    assert ws and p.stats().conditions["implausible:accel_mps2"] == 0
+
+
+def test_a_speed_jump_no_truck_makes_is_refused() -> None:
+    jump = with_values({"CCVS1": {"speed_mps": 40.0}})
+    p, _ = run(traffic(15.0, lambda t: jump(t) if 5.0 <= t < 5.05 else CRUISE))
+    assert p.stats().events["implausible:speed_mps"] == 1
+    assert p.stats().rejections["invalid:speed_mps"] > 0

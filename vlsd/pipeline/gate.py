@@ -83,6 +83,8 @@ class Gate:
             if reason is not None:
                 failing.append(reason)
                 unknown.add(name)
+        if "accel_mps2" not in unknown and sig.accel_implausible(t):
+            failing.append("implausible:accel_mps2")
         if not has_reference_torque:
             failing.append("no_reference_torque")
         values = sig.by_name

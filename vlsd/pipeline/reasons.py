@@ -113,6 +113,11 @@ def explain_conditions(
                 out.append("torque converter lockup never engaged (ETC1 SPN 573)")
             else:
                 out.append(f"{DRIVELINE_WORDS.get(gearbox or 'manual', 'driveline open')} {share}")
+        elif reason == "implausible:accel_mps2":
+            group = ACCEL_GROUPS.get(config.accel_source, "?")
+            out.append(
+                f"acceleration ({group}) inconsistent with the change of wheel speed {share}"
+            )
         elif reason == "no_reference_torque":
             out.append(
                 "no engine reference torque: no EC1 from the engine (give the reference torque "

@@ -47,6 +47,9 @@ REFERENCE_TORQUE_RANGE_NM = (200.0, 4000.0)
 # 8 m/s^2 (0.8 g); a larger step between two frames of one sender is not a truck's.
 MAX_SPEED_RATE_MPS2 = 15.0
 MIN_SPEED_JUMP_MPS = 1.0  # below this a step is never called a jump (quantisation, jitter)
+# A measured acceleration (VDC2/ACCS) this far from the wheel speed's slope is not the truck's:
+# an accelerometer also senses g sin(grade), about 1 m/s^2 on a 10 % grade.
+MAX_ACCEL_MISMATCH_MPS2 = 2.0
 
 
 def groups_read(accel_source: str) -> tuple[str, ...]:
@@ -277,6 +280,9 @@ class Signals:
         self.by_name = {n: Signal(source_key(sources, groups.get(n, ""), n)) for n in names}
         self.stale_s = {n: staleness_s.get(n, 0.35) for n in self.by_name}
         self.derived = DerivedAccel(derived_span_s) if derived_span_s is not None else None
+        # with a measured acceleration: the wheel speed's slope, to check it against
+        self._check_span = DerivedAccel(1.0) if derived_span_s is None else None
+        self.wheel_slope = Signal() if self._check_span is not None else None
         self.reference = ReferenceTorque(sources.get("reference_torque"), counters, self.warnings)
 
     def offer(self, t: float, sa: int, name: str, v: float | None) -> int:
@@ -294,6 +300,11 @@ class Signals:
                     self.derived.clear()
                 return 0
         got = s.offer(t, sa, v, limit)
+        if name == "speed_mps" and self._check_span is not None and got > 0:
+            slope = self._check_span.update(t, s.value)
+            if slope is not None and self.wheel_slope is not None:
+                self.wheel_slope.value = slope
+                self.wheel_slope.t_valid = t
         if name == "speed_mps" and self.derived is not None and got >= 0:
             if got == 0:
                 if s.sa == sa or s.sa == NO_SOURCE:
@@ -317,6 +328,14 @@ class Signals:
             return f"invalid:{name}"
         return f"stale:{name}"
 
+    def accel_implausible(self, t: float) -> bool:
+        """A measured acceleration inconsistent with the change of the wheel speed (both fresh
+        at t; never with acceleration derived from the wheel speed itself)."""
+        w = self.wheel_slope
+        if w is None or not w.fresh(t, self.stale_s["speed_mps"]):
+            return False
+        return abs(self.by_name["accel_mps2"].value - w.value) > MAX_ACCEL_MISMATCH_MPS2
+
     def engine_sa(self) -> int | None:
         sa = self.by_name["engine_speed_rpm"].sa
         return None if sa == NO_SOURCE else sa
@@ -328,6 +347,8 @@ class Signals:
             s.forget()
         if self.derived is not None:
             self.derived.clear()
+        if self._check_span is not None:
+            self._check_span.clear()
 
     def report(self) -> dict[str, SignalReport]:
         return {n: SignalReport.of(s) for n, s in self.by_name.items()}
