@@ -58,10 +58,23 @@ truck:
   reference_torque_nm: null
   # A state file mass below this is ignored. Default: the profile's curb mass.
   curb_mass_kg: 6800.0
-  # Pin a group to one sender when several send it (e.g. CCVS1 from engine and cab):
-  # group name -> source address. Groups: EEC1, EEC2, CCVS1, ETC1, ETC2, VDC2, ACCS.
+  # Each signal is read from the first sender that gives it a valid value (several ECUs may
+  # send one group: CCVS1 from engine and cab). Pin a group or one signal to a sender: name ->
+  # source address. Groups: EEC1, EEC2, CCVS1, ETC1, ETC2, VDC2, ACCS; signals: speed_mps,
+  # brake_switch, pedal_pct, engine_speed_rpm, current_gear, ... and reference_torque (EC1;
+  # default: the sender of EEC1).
   sources: {}
-  #   CCVS1: 0
+  #   speed_mps: 0
+  #   brake_switch: 0x31
+  # The gate's driveline rule: manual (CCVS1 clutch switch), amt (ETC1 driveline engaged, no
+  # shift), torque_converter (ETC1 lockup engaged, SPN 573, no shift) or auto (from the bus).
+  gearbox: auto
+  # With the driveline known, a gear that does not match the engine-to-wheel speed ratio
+  # (15 % tolerance) is refused: gear ratios (first gear first), axle ratio, rolling radius.
+  driveline:
+    gear_ratios: null
+    axle_ratio: null
+    wheel_radius_m: null
   # The truck's correction, fitted by `vlsd calibrate -o FILE` on its own trips of known mass
   # (README, Calibration); null: none. Refused if fitted for another model or truck profile.
   calibration: null

@@ -10,7 +10,9 @@ from test_pipeline import CRUISE, run, traffic, with_values
 
 from vlsd.config import ConfigError, parse_config
 from vlsd.pipeline import PipelineConfig
+from vlsd.pipeline.config import gear_rpm_per_mps
 from vlsd.sim.ecu import SensorConfig
+from vlsd.truck import REFERENCE_TRUCK
 
 AUTOMATIC = {"CCVS1": {**CRUISE["CCVS1"], "clutch_switch": None}}
 
@@ -65,3 +67,17 @@ def test_gearbox_setting() -> None:
         parse_config({"truck": {"gearbox": "cvt"}})
     with pytest.raises(ValueError, match="Expected gearbox one of"):
         PipelineConfig(gearbox="cvt")
+
+
+def test_a_gear_that_does_not_match_the_engine_to_wheel_ratio_is_refused() -> None:
+    """With the driveline known (truck.driveline), the simulated truck's gears match; a truck
+    whose ETC2 claims a gear its engine speed does not fit is refused."""
+    p = REFERENCE_TRUCK
+    right = gear_rpm_per_mps(p.gear_ratios, p.final_drive, p.wheel_radius_m)
+    session = session_after(pulls(9000.0, SensorConfig()), PipelineConfig(gear_rpm_per_mps=right))
+    assert session.stats().conditions["implausible:current_gear"] == 0
+    assert session.stats().published.state == "converged"
+    wrong = right[:-1] + (right[-1] * 1.3,)  # the top gear 30 % off
+    session = session_after(pulls(9000.0, SensorConfig()), PipelineConfig(gear_rpm_per_mps=wrong))
+    assert session.stats().windows == 0
+    assert session.stats().rejections["implausible:current_gear"] > 100

@@ -24,7 +24,13 @@ from vlsd.aggregate import ActivationRule, AggregateConfig
 from vlsd.errors import ConfigError
 from vlsd.j1939.name import SETTABLE_FIELDS, Name
 from vlsd.models import shipped
-from vlsd.pipeline.config import ACCEL_SOURCES, DEFAULT_ACCEL_SOURCE, GEARBOXES, PipelineConfig
+from vlsd.pipeline.config import (
+    ACCEL_SOURCES,
+    DEFAULT_ACCEL_SOURCE,
+    GEARBOXES,
+    PipelineConfig,
+    gear_rpm_per_mps,
+)
 from vlsd.pipeline.signals import SOURCE_GROUPS, SOURCE_SIGNALS
 
 DEFAULT_STATE_FILE = "/var/lib/vlsd/state.json"
@@ -71,6 +77,8 @@ class TruckConfig:
     # group or signal (or reference_torque) -> only this SA; a signal's own key wins
     sources: dict[str, int] = field(default_factory=dict)
     gearbox: str = "auto"  # the gate's driveline rule: manual, amt, torque_converter, auto
+    # engine rpm per m/s in each gear, from `truck.driveline` (empty: the gear is not checked)
+    gear_rpm_per_mps: tuple[float, ...] = ()
     calibration: str | None = None  # the truck's correction (vlsd calibrate -o FILE)
     calibrate_when_empty: bool = False  # fit it on the first empty trip after a marked stop
 
@@ -98,6 +106,7 @@ class DaemonConfig:
             reference_torque_nm=t.reference_torque_nm,
             sources=dict(t.sources),
             gearbox=t.gearbox,
+            gear_rpm_per_mps=t.gear_rpm_per_mps,
         )
 
     def aggregate_config(self) -> AggregateConfig:
@@ -259,12 +268,40 @@ def _sources(sec: _Section) -> dict[str, int]:
     for key in list(sec.data):
         if key not in SOURCE_GROUPS and key not in SOURCE_SIGNALS:
             raise ConfigError(
-                f"config: {sec.where}.{key}: expected a group ({', '.join(SOURCE_GROUPS)}) or "
-                f"a signal ({', '.join(SOURCE_SIGNALS)}), but got an unknown name"
+                f"config: {sec.where}.{key}: expected one of {', '.join(SOURCE_GROUPS)} (a group) "
+                f"or of {', '.join(SOURCE_SIGNALS)} (a signal), but got an unknown name"
             )
         out[str(key)] = sec.integer(str(key), 0, 0, 253)
     sec.done()
     return out
+
+
+def _driveline(sec: _Section) -> tuple[float, ...]:
+    """`truck.driveline`: gear_ratios (a list, first gear first), axle_ratio and wheel_radius_m,
+    all or none; as engine rpm per m/s of wheel speed in each gear."""
+    full = sec._key("gear_ratios")
+    ratios = sec.data.get("gear_ratios")
+    axle = sec.number("axle_ratio", None, 0.0, 50.0, lo_open=True, optional=True)
+    radius = sec.number("wheel_radius_m", None, 0.0, 2.0, lo_open=True, optional=True)
+    sec.done()
+    if ratios is None and axle is None and radius is None:
+        return ()
+    good = (
+        isinstance(ratios, list)
+        and ratios
+        and all(
+            isinstance(r, int | float) and not isinstance(r, bool) and 0 < r < 50 for r in ratios
+        )
+    )
+    if not good:
+        raise _fail(full, "a list of gear ratios, each > 0 and < 50", ratios)
+    if axle is None or radius is None:
+        raise ConfigError(
+            f"config: {sec.where}: expected gear_ratios, axle_ratio and wheel_radius_m together, "
+            "but got only some"
+        )
+    assert isinstance(ratios, list)
+    return gear_rpm_per_mps(tuple(float(r) for r in ratios), axle, radius)
 
 
 def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
@@ -309,6 +346,7 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
         curb_mass_kg=t.real("curb_mass_kg", d_t.curb_mass_kg, 0.0, 642550.0, lo_open=True),
         sources=_sources(t.section("sources")),
         gearbox=str(t.string("gearbox", TruckConfig.gearbox, GEARBOXES)),
+        gear_rpm_per_mps=_driveline(t.section("driveline")),
         calibration=t.string("calibration", None, optional=True),
         calibrate_when_empty=t.boolean("calibrate_when_empty", False),
     )

@@ -75,8 +75,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        help="the daemon's configuration: its truck section's sources, gearbox and reference "
-        "torque apply",
+        help="the daemon's configuration: its truck section's sources, gearbox, driveline and "
+        "reference torque apply",
     )
     p.add_argument(
         "--source",
@@ -113,6 +113,7 @@ def _truck_settings(args: argparse.Namespace) -> dict[str, Any]:
         truck = load_config(args.config).truck
         sources.update(truck.sources)
         out["gearbox"] = truck.gearbox
+        out["gear_rpm_per_mps"] = truck.gear_rpm_per_mps
         if args.reference_torque_nm is None and truck.reference_torque_nm is not None:
             out["reference_torque_nm"] = truck.reference_torque_nm
     for item in args.source:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -31,6 +32,18 @@ DEFAULT_STALENESS_S = {
 }
 
 
+# Engine speed and gear disagree when the engine turns more than this far from the speed the
+# gear's ratio gives (tyre wear and load change the rolling radius by a few percent).
+GEAR_RATIO_TOLERANCE = 0.15
+
+
+def gear_rpm_per_mps(
+    gear_ratios: tuple[float, ...], axle_ratio: float, wheel_radius_m: float
+) -> tuple[float, ...]:
+    """Engine rpm per m/s of wheel speed in each gear: gear ratio x axle ratio / (2 pi r) x 60."""
+    return tuple(g * axle_ratio * 60.0 / (2.0 * math.pi * wheel_radius_m) for g in gear_ratios)
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     sample_rate_hz: float = 10.0
@@ -47,6 +60,9 @@ class PipelineConfig:
     # group or signal (or "reference_torque") -> only this SA; a signal's own key wins
     sources: dict[str, int] = field(default_factory=dict)
     gearbox: str = "auto"  # the gate's driveline rule: manual, amt, torque_converter, auto
+    # engine rpm per m/s of wheel speed in each gear (1, 2, ...; `gear_rpm_per_mps`): where
+    # given, a gear that does not match the engine-to-wheel speed ratio is refused
+    gear_rpm_per_mps: tuple[float, ...] = ()
     # Gate reasons that only flag a window instead of ending it. Evaluation uses this to judge the
     # network on the paper's T4-T6 (braking, below 60 km/h) as the paper does; never the daemon.
     flag_only: tuple[str, ...] = ()
@@ -69,6 +85,10 @@ class PipelineConfig:
         if self.gearbox not in GEARBOXES:
             raise ValueError(
                 f"Expected gearbox one of {', '.join(GEARBOXES)}, but got {self.gearbox!r}."
+            )
+        if not all(math.isfinite(k) and k > 0 for k in self.gear_rpm_per_mps):
+            raise ValueError(
+                f"Expected positive rpm per m/s for each gear, but got {self.gear_rpm_per_mps}."
             )
         flaggable = {"braking", "speed_low", "speed_high"}
         if not set(self.flag_only) <= flaggable:

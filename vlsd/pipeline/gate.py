@@ -19,8 +19,10 @@ is "the" reason, counted in `rejections`; all of them are counted in `conditions
 
 from __future__ import annotations
 
-from vlsd.pipeline.config import GEARBOXES, PipelineConfig
-from vlsd.pipeline.signals import Signals
+from vlsd.pipeline.config import GEAR_RATIO_TOLERANCE, GEARBOXES, PipelineConfig
+from vlsd.pipeline.signals import Signal, Signals
+
+MIN_RATIO_SPEED_MPS = 3.0  # below this the wheel speed is too coarse to check a gear by
 
 # Signals every accepted sample needs, in the order their trouble is reported.
 REQUIRED = (
@@ -89,6 +91,7 @@ class Gate:
             failing.append("no_reference_torque")
         values = sig.by_name
         open_ = False
+        before_driveline = len(failing)
         for name, wanted in DRIVELINE[self.gearbox(t)]:
             reason = sig.fresh(name, t)
             if reason is not None:
@@ -102,6 +105,10 @@ class Gate:
             and round(values["current_gear"].value) != self.config.top_gear
         ):
             failing.append("not_top_gear")
+        closed = not open_ and len(failing) == before_driveline
+        known = not unknown & {"current_gear", "engine_speed_rpm", "speed_mps"}
+        if closed and known and not self._gear_matches(values):
+            failing.append("implausible:current_gear")
         if "brake_switch" not in unknown and values["brake_switch"].value != 0.0:
             failing.append("braking")
         if "speed_mps" not in unknown:
@@ -111,6 +118,16 @@ class Gate:
             elif speed > self._max_mps:
                 failing.append("speed_high")
         return failing
+
+    def _gear_matches(self, values: dict[str, Signal]) -> bool:
+        """With the driveline closed: the engine turns as the gear's ratio says (where known)."""
+        k = self.config.gear_rpm_per_mps
+        gear = round(values["current_gear"].value)
+        speed = values["speed_mps"].value
+        if not k or not 1 <= gear <= len(k) or speed < MIN_RATIO_SPEED_MPS:
+            return True
+        expected = k[gear - 1] * speed
+        return abs(values["engine_speed_rpm"].value - expected) <= GEAR_RATIO_TOLERANCE * expected
 
 
 __all__ = ["DRIVELINE", "GEARBOXES", "REASONS", "REQUIRED", "Gate"]
