@@ -106,7 +106,10 @@ def physical_reasons(stats: SessionStats, config: PipelineConfig) -> list[str]:
     if stats.published.mass_kg is not None:
         return []
     refused = sum(stats.rejections.values())
-    return explain_conditions(stats.conditions, refused, stats.signals, config, stats.gearbox)
+    conditions = Counter(stats.conditions)
+    if stats.reference_torque_nm is not None:  # missing only before the first EC1
+        del conditions["no_reference_torque"]
+    return explain_conditions(conditions, refused, stats.signals, config, stats.gearbox)
 
 
 def model_mass_bounds(model: LstmModel) -> tuple[float, float] | None:
