@@ -13,8 +13,8 @@ summarised in shared/design/j1939.md):
   byte 1, requester and PGN in bytes 5-8), global ones for unsent groups ignored, for Address
   Claimed answered with our claim.
 - Contention: a lower NAME takes the address (we move into 128..247, or with no arbitrary
-  address capability send Cannot Claim from 254 and fall silent); a higher one loses to our
-  re-asserted claim.
+  address capability send Cannot Claim from 254 and fall silent until a new attempt 2 s
+  later); a higher one loses to our re-asserted claim.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from daemon_support import (
     daemon_config,
     from_sa,
     of_pgn,
+    pgn_of,
     request_text,
     status_state,
     write_tiny_model,
@@ -53,6 +54,9 @@ DAEMON_SA = 128
 TESTER_SA = 0xF9  # off-board diagnostic tool
 OTHER_SA = 0x81
 PGN_ENGINE_TEMPERATURE = 0xFEEE  # ET1, 65262: a group vlsd does not send
+PGN_DM1 = 0xFECA  # sent every second (J1939-73)
+PGN_TP_CM = 0xEC00
+PGN_TP_DT = 0xEB00
 CLAIM_WAIT_S = 0.25  # J1939-81: no other frame until 250 ms after an uncontested claim
 ANSWER_WITHIN_S = 0.2  # J1939-21: a Request is answered within 200 ms
 #: a frame sent before the daemon had read a rival's claim: held to the same 200 ms bound
@@ -171,7 +175,9 @@ def test_answers_requests_for_cvw_and_its_claim_and_nacks_other_groups(
         t_sent = next(t for t, f in seen[before:] if f == sent)
         time.sleep(0.6)  # answers come at once; this is the silence that must follow otherwise
         after = sent_by_daemon(dump.timed()[before:], ours)
-        return t_sent, after
+        # DM1 (every second, by BAM while inputs are missing) is not an answer
+        periodic = (PGN_DM1, PGN_TP_CM, PGN_TP_DT)
+        return t_sent, [(t, f) for t, f in after if pgn_of(f) not in periodic]
 
     with TimedCandump() as dump:
         # long periods: any CVW after the first periodic one is an answer
@@ -248,8 +254,8 @@ def test_lower_name_takes_the_address_and_the_daemon_moves(
     in_flight = [(t, f) for t, f in mine if t < t_new]
     assert all(t - t_rival < IN_FLIGHT_S for t, _ in in_flight), in_flight
     assert not from_sa([x for x in mine if x[0] >= t_new], DAEMON_SA), "still sending from 128"
-    cvw = of_pgn(mine, PGN_CVW)
-    assert len(cvw) >= 3 and all(f.can_id & 0xFF == new_sa for _, f in cvw)
+    cvw = of_pgn([x for x in mine if x[0] >= t_new], PGN_CVW)
+    assert len(cvw) >= 2 and all(f.can_id & 0xFF == new_sa for _, f in cvw)
     assert cvw[0][0] - t_new >= CLAIM_WAIT_S - 0.005
 
 
@@ -279,15 +285,17 @@ def test_without_arbitrary_address_capability_losing_means_cannot_claim_and_sile
         assert first[0][1] == claim_frame(DAEMON_SA, name)
         before = len(dump.timed())
         can_utils.run("cansend", VCAN_CHANNEL, rival.text)
-        time.sleep(2.0)  # four CVW periods
+        time.sleep(1.0)  # two CVW periods, before the daemon's first new attempt (2 s)
         after_rival = dump.timed()[before:]
         # a global request for Address Claimed is answered with Cannot Claim (after 0..153 ms)
         ask = request_text(0xFF, TESTER_SA, PGN_ADDRESS_CLAIMED)
         asked = CanFrame(int(ask[:8], 16), bytes.fromhex(ask[9:]), True)
         mark = len(dump.timed())
         can_utils.run("cansend", VCAN_CHANNEL, ask)
-        time.sleep(1.0)
+        time.sleep(0.4)
         answered = sent_by_daemon(dump.timed()[mark:], {asked})
+        # the rival (one cansend) never claims again: the new attempt gets the address back
+        retried = dump.wait_until(lambda fs: len(of_pgn(fs[mark:], PGN_CVW)) >= 1, 10.0)[mark:]
         assert daemon.alive()
         assert daemon.stop() == 0, daemon.log_tail()
 
@@ -297,5 +305,7 @@ def test_without_arbitrary_address_capability_losing_means_cannot_claim_and_sile
     assert gave_up, [f.text for _, f in mine]
     in_flight, rest = mine[: gave_up[0]], mine[gave_up[0] :]
     assert all(t - t_rival < IN_FLIGHT_S for t, _ in in_flight), in_flight
-    assert [f for _, f in rest] == [cannot_claim]  # then silence, for four CVW periods
+    assert [f for _, f in rest] == [cannot_claim]  # then silence, for two CVW periods
     assert [f for _, f in answered] == [cannot_claim]
+    t_retry, again = of_pgn(from_sa(retried, DAEMON_SA), PGN_ADDRESS_CLAIMED)[0]
+    assert again == claim_frame(DAEMON_SA, name) and t_retry - t_rival >= 2.0 - 0.01

@@ -8,7 +8,7 @@ frame by frame. Rules, from SAE J1939-81 (network management) and SAE J1939-21 (
   contest. A claim for the same address from another NAME is resolved by the NAME: the
   numerically lower one wins. The winner re-sends its claim; the loser, if arbitrary-address
   capable, claims a free address in 128..247 (the self-configurable range), else sends Cannot
-  Claim (Address Claimed from the null address 254) and falls silent.
+  Claim (Address Claimed from the null address 254) and falls silent until a new attempt (below).
 - Every Request (PGN 59904) for Address Claimed, global or to our address, is answered with our
   claim; a node that cannot claim answers global ones with Cannot Claim after a pseudo-random
   delay of 0..153 ms, as J1939-81 asks, so that several such nodes do not collide.
