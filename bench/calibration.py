@@ -4,8 +4,9 @@ Each truck differs from its profile (class2-rigid) as a real one would: drag are
 rolling-resistance coefficients scaled by factors drawn in [0.8, 1.2], and its engine's torque
 estimate (SPN 513) off by a gain drawn in [0.95, 1.05]. Seeds start at 7001 (never used to
 choose anything). Per truck: three calibration trips (the tailored WLTC at the curb mass, at mid
-range and at the top of the model's range), each fitted kind of vlsd.calibration.FITS (and
-"gain" on the empty trip alone), then a fourth trip at another mass replayed through the
+range and at the top of the model's range), each kind of vlsd.calibration.FITS fitted (and
+"gain" on the empty trip alone; "gain+accel": the input correction without its torque offset;
+a refused fit is recorded), then a fourth trip at another mass replayed through the
 daemon's session with each calibration. Figures: the fourth trip's published error (worst after
 the first estimate, and final), before and after. Prints a table, writes out/calibration.json.
 
@@ -28,6 +29,7 @@ import numpy as np
 
 from vlsd import models
 from vlsd.calibration import FITS, Calibration, fit, recording_session, trip_of
+from vlsd.errors import DataError
 from vlsd.model import load_model
 from vlsd.pipeline.config import PipelineConfig
 from vlsd.session import Session
@@ -36,6 +38,11 @@ from vlsd.sim.scenario import CycleRun, RunSpec
 from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
 FIRST_SEED = 7001
+# What is fitted: vlsd calibrate's kinds, and the input correction without the torque offset.
+VARIANTS: dict[str, tuple[str, ...]] = {
+    **FITS,
+    "gain+accel": ("torque_gain", "accel_offset_mps2"),
+}
 
 
 def held_out_truck(seed: int) -> tuple[TruckParams, float, dict[str, float]]:
@@ -86,9 +93,13 @@ def one_truck(job: tuple[int, str]) -> dict[str, Any]:
         trips.append(trip_of(f"trip{k + 1}", mass, session, windows))
     calibrations: dict[str, Calibration | None] = {"none": None}
     fits: dict[str, Any] = {}
-    for kind in FITS:
+    for kind, names in VARIANTS.items():
         chosen = trips[:1] if kind == "gain" else trips  # gain: the empty trip alone
-        result = fit(chosen, model, kind)
+        try:
+            result = fit(chosen, model, kind, names=names)
+        except DataError as exc:  # refused: recorded, the trip replayed without it
+            fits[kind] = {"refused": str(exc)}
+            continue
         calibrations[kind] = result.calibration
         fits[kind] = result.figures()
     sessions = {k: Session(model, config, calibration=c) for k, c in calibrations.items()}
@@ -97,7 +108,7 @@ def one_truck(job: tuple[int, str]) -> dict[str, Any]:
         msg = to_message(frame)
         for kind, session in sessions.items():
             series[kind].extend(session.feed(msg))
-    test = {}
+    test = {kind: {"worst_pct": None, "final_pct": None} for kind in ["none", *VARIANTS]}
     for kind, windows in series.items():
         worst, final = _published_errors(windows, test_mass)
         test[kind] = {"worst_pct": worst, "final_pct": final}
@@ -141,16 +152,25 @@ def main() -> int:
         print(line)
     summary = {}
     for k in kinds:
-        worst = [abs(r["test"][k]["worst_pct"] or np.inf) for r in rows]
-        final = [abs(r["test"][k]["final_pct"] or np.inf) for r in rows]
+        worst = [
+            abs(r["test"][k]["worst_pct"]) for r in rows if r["test"][k]["worst_pct"] is not None
+        ]
+        final = [
+            abs(r["test"][k]["final_pct"]) for r in rows if r["test"][k]["final_pct"] is not None
+        ]
+        missing = len(rows) - len(final)  # fit refused, or nothing published
         summary[k] = {
-            "max_abs_worst_pct": max(worst),
-            "max_abs_final_pct": max(final),
-            "mean_abs_final_pct": float(np.mean(final)),
+            "max_abs_worst_pct": max(worst, default=None),
+            "max_abs_final_pct": max(final, default=None),
+            "mean_abs_final_pct": float(np.mean(final)) if final else None,
+            "trucks_without": missing,
         }
+        if not final:
+            print(f"{k:>10}: no figures ({missing} trucks refused or unpublished)")
+            continue
         print(
-            f"{k:>7}: worst published error {max(worst):.2f} % (max over trucks), final "
-            f"{max(final):.2f} % (max), {np.mean(final):.2f} % (mean)"
+            f"{k:>10}: worst published error {max(worst):.2f} % (max over trucks), final "
+            f"{max(final):.2f} % (max), {np.mean(final):.2f} % (mean); {missing} trucks without"
         )
     wall = time.perf_counter() - start
     print(f"{wall:.0f} s wall on {args.workers} workers", file=sys.stderr)

@@ -54,7 +54,7 @@ PARAMETERS: dict[str, tuple[float, float]] = {
 }
 # What `vlsd calibrate --fit` offers. "gain" is what trips at one mass (empty trips) allow.
 FITS: dict[str, tuple[str, ...]] = {
-    "input": ("torque_gain", "accel_offset_mps2"),
+    "input": ("torque_gain", "accel_offset_mps2", "torque_offset_nm"),
     "gain": ("torque_gain",),
     "output": ("mass_gain", "mass_offset_kg"),
 }
@@ -306,10 +306,8 @@ def _predict(model: Any, calibration: Calibration, windows: np.ndarray) -> np.nd
     return np.asarray(calibration.mass(model.predict(calibration.features(windows))))
 
 
-def check_trips(trips: Sequence[Trip], kind: str) -> None:
-    """Refuse (DataError, one line) what cannot support a fit of `kind`."""
-    if kind not in FITS:
-        raise DataError(f"calibrate: expected a fit among {', '.join(FITS)}, but got {kind!r}")
+def check_trips(trips: Sequence[Trip], kind: str, n: int) -> None:
+    """Refuse (DataError, one line) what cannot support a fit of `n` parameters (`kind`)."""
     if not trips:
         raise DataError("calibrate: expected at least one log of known mass, but got none")
     for trip in trips:
@@ -319,7 +317,6 @@ def check_trips(trips: Sequence[Trip], kind: str) -> None:
                 f"used windows (gated top-gear driving under pedal), but got {trip.distinct}"
             )
     masses = np.array([t.mass_kg for t in trips])
-    n = len(FITS[kind])
     span = (masses.max() - masses.min()) / masses.mean()
     if n > 1 and span < MIN_MASS_SPAN:
         raise DataError(
@@ -334,13 +331,15 @@ def fit(
     model: Any,
     kind: str = DEFAULT_FIT,
     base: Calibration | None = None,
+    names: tuple[str, ...] | None = None,
     iterations: int = 12,
 ) -> Fit:
-    """Fit the parameters of `kind` (FITS) to the trips (Gauss-Newton, trips weighted alike),
-    from `base`'s values (the others kept as `base` has them; default: neutral)."""
-    check_trips(trips, kind)
+    """Fit the parameters of `kind` (FITS; or `names` of PARAMETERS, `kind` then a label) to
+    the trips (Gauss-Newton, trips weighted alike), from `base`'s values (the others kept as
+    `base` has them; default: neutral)."""
+    names = FITS[kind] if names is None else names
+    check_trips(trips, kind, len(names))
     base = Calibration() if base is None else base
-    names = FITS[kind]
     windows = np.concatenate([t.windows for t in trips])
     truth = np.concatenate([np.full(len(t.windows), t.mass_kg) for t in trips])
     # Weight: each trip counts as its distinct windows, shared among its (overlapping) windows.
