@@ -83,7 +83,7 @@ def test_config_takes_sources_per_group_and_per_signal() -> None:
     )
     assert cfg.truck.sources == {"CCVS1": 0, "brake_switch": 0x31, "reference_torque": 0}
     assert cfg.pipeline_config().sources == cfg.truck.sources
-    with pytest.raises(ConfigError, match="truck.sources.speed: expected a group"):
+    with pytest.raises(ConfigError, match="truck.sources.speed: expected one of EEC1"):
         parse_config({"truck": {"sources": {"speed": 0}}})
 
 
