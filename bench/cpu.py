@@ -1,7 +1,8 @@
 """The daemon's CPU per frame on python-can's `virtual` bus, against a bare python-can receive
 loop on the same traffic in the same run.
 
-    .venv/bin/python bench/cpu.py [--seconds 20] [--repeat 3] [--json out/bench-cpu.json]
+    .venv/bin/python bench/cpu.py [--seconds 20] [--repeat 3] [--traffic truck bus-500k ...]
+        [--json out/bench-cpu.json]
 
 Traffic (each `--seconds` of bus time, the simulated truck driving at 70 km/h with its
 background groups, plus):
@@ -215,6 +216,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="bus time per traffic")
     parser.add_argument("--repeat", type=int, default=3, help="runs per traffic (median)")
+    parser.add_argument("--traffic", nargs="+", help="only these (default: all)")
     parser.add_argument("--json", default="out/bench-cpu.json")
     args = parser.parse_args()
     truck = truck_frames(args.seconds)
@@ -225,7 +227,8 @@ def main() -> int:
         "flood-2000": flooded(truck, 2000.0),
         "flood-4000": flooded(truck, 4000.0),
     }
-    rows = [measure(name, frames, args.repeat) for name, frames in traffics.items()]
+    chosen = args.traffic or list(traffics)
+    rows = [measure(name, traffics[name], args.repeat) for name in chosen]
     report = {
         "full_bus_frames_per_s": {
             "250k": round(full_bus_rate(250_000)),
