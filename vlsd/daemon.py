@@ -209,7 +209,6 @@ class Daemon:
         self._other_pgns = {self._codec.group(n).pgn: n for n in OTHER_MASS_GROUPS}
         self._dm1_stats: SessionStats | None = None  # at the last DM1
         self._dm1_exceptions = 0
-        self._drops_base: int | None = None
         self._summary_counts: dict[str, int] = {}
         self.start_s = clock()
         self.ready_s: float | None = None
@@ -461,13 +460,10 @@ class Daemon:
     def _read_drops(self, now: float) -> None:
         total = None if self.bus is None else kernel_drops(self.bus)
         if total is None:
-            return
-        if self._drops_base is None:
-            self._drops_base = total
-        dropped = total - self._drops_base
-        if dropped > self.stats.rx_dropped:
+            return  # the socket counts from its opening: that is ours
+        if total > self.stats.rx_dropped:
             self.diagnostics.frames_dropped(now)
-        self.stats.rx_dropped = dropped
+        self.stats.rx_dropped = total
 
     def _network_summary(self, node: Node) -> None:
         """One line for the last NETWORK_SUMMARY_S, if contests, floods or drops happened."""
@@ -667,6 +663,7 @@ class Daemon:
 
     def _shutdown(self) -> None:
         self.notifier.stopping(self._status_text())
+        self._read_drops(self.clock())  # the last stats line has the final count
         if self.published is not None and self.published.state == "converged":
             self._save(self.published)
         if self.bus is not None and self._own_bus:
