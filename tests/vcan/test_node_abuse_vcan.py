@@ -343,7 +343,11 @@ def test_kernel_transport_rts_gets_an_abort_bam_is_reassembled_and_cvw_reaches_a
     assert (abort.can_id >> 8) & 0xFF == KERNEL_SA  # to the sender
     assert abort.data == bytes((0xFF, 1, 0xFF, 0xFF, 0xFF, 0x00, 0xEF, 0x00))
     assert t_abort - rts[0][0] < 0.2
-    kernel_aborts = [f.text for _, f in cm if f.can_id & 0xFF == KERNEL_SA and f.data[0] == 0xFF]
+    kernel_aborts = [
+        f"{f.text} at +{(t - rts[0][0]) * 1e3:.0f} ms"
+        for t, f in cm
+        if f.can_id & 0xFF == KERNEL_SA and f.data[0] == 0xFF
+    ]
     print(
         f"RTS -> Connection Abort in {(t_abort - rts[0][0]) * 1e3:.1f} ms (candump times); "
         f"the kernel's own aborts after it: {kernel_aborts}"
