@@ -290,7 +290,9 @@ class Signals:
         derived acceleration and is checked for jumps no truck makes."""
         s = self.by_name[name]
         limit = self.stale_s[name]
-        if name == "speed_mps" and v is not None and s.sa == sa and s.fresh(t, limit):
+        if name != "speed_mps":
+            return s.offer(t, sa, v, limit)
+        if v is not None and s.sa == sa and s.fresh(t, limit):
             dt = t - s.t_valid
             jump = abs(v - s.value)
             if jump > MIN_SPEED_JUMP_MPS and jump > MAX_SPEED_RATE_MPS2 * dt:
@@ -300,12 +302,12 @@ class Signals:
                     self.derived.clear()
                 return 0
         got = s.offer(t, sa, v, limit)
-        if name == "speed_mps" and self._check_span is not None and got > 0:
+        if self._check_span is not None and got > 0:
             slope = self._check_span.update(t, s.value)
             if slope is not None and self.wheel_slope is not None:
                 self.wheel_slope.value = slope
                 self.wheel_slope.t_valid = t
-        if name == "speed_mps" and self.derived is not None and got >= 0:
+        if self.derived is not None and got >= 0:
             if got == 0:
                 if s.sa == sa or s.sa == NO_SOURCE:
                     self.derived.clear()
