@@ -152,6 +152,14 @@ def test_daemon_config_key(tmp_path) -> None:
 
     session = Daemon(config)._load()
     assert session.calibration is not None and session.calibration.torque_gain == 0.97
+    # Self-calibration: the daemon's session records its windows for the watch, same values.
+    config = parse_config(
+        {"truck": {"calibration": str(cal), "calibrate_when_empty": True}, "state_file": None}
+    )
+    daemon = Daemon(config)
+    session = daemon._load()
+    assert daemon._empty_watch is not None and daemon._empty_watch.marker == tmp_path / "empty"
+    assert session.calibration is not None and session.calibration.torque_gain == 0.97
 
 
 def test_daemon_calibrates_itself_on_the_empty_trip_after_a_stop(tmp_path, model, caplog) -> None:
