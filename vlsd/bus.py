@@ -169,21 +169,10 @@ def paced(
         yield msg
 
 
-def send_paced(
-    bus: can.BusABC,
-    messages: Iterable[can.Message],
-    rate: float = 1.0,
-    keep_timestamps: bool = False,
-) -> int:
-    """`paced` to the end; returns the count of messages sent or passed."""
-    return sum(1 for _ in paced(bus, messages, rate, keep_timestamps))
-
-
 __all__ = [
     "BusHealth",
     "kernel_drops",
     "open_bus",
     "paced",
-    "send_paced",
     "set_receive_buffer",
 ]

@@ -10,12 +10,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
+from vlsd.bus import open_bus
 from vlsd.cli import add_truck_option, require_extra
 from vlsd.errors import UsageError, check_writable
 from vlsd.progress import Progress
 from vlsd.sim.drivers import Manoeuvre, training_grid
 from vlsd.sim.ecu import SensorConfig
-from vlsd.sim.output import open_bus, play, supported_suffix, write_log
+from vlsd.sim.output import play, supported_suffix, write_log
 from vlsd.sim.road import parse_road
 from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, Run, RunSpec
 from vlsd.sim.traffic import QUIRKS

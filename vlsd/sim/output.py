@@ -10,7 +10,7 @@ from pathlib import Path
 
 import can
 
-from vlsd.bus import open_bus, send_paced
+from vlsd.bus import paced
 from vlsd.errors import UsageError
 from vlsd.sim.traffic import Frame
 
@@ -101,7 +101,7 @@ def play(
     bus: can.BusABC, frames: Iterable[Frame], rate: float = 1.0, keep_timestamps: bool = False
 ) -> int:
     """Send simulated frames at their recorded pace (`vlsd.bus.paced`); returns the count sent."""
-    return send_paced(bus, (to_message(f) for f in frames), rate, keep_timestamps)
+    return sum(1 for _ in paced(bus, (to_message(f) for f in frames), rate, keep_timestamps))
 
 
-__all__ = ["open_bus", "play", "supported_suffix", "to_message", "truth_path", "write_log"]
+__all__ = ["play", "supported_suffix", "to_message", "truth_path", "write_log"]
