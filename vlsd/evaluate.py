@@ -475,8 +475,7 @@ def markdown(result: Mapping[str, Any]) -> str:
         "every moment after its first value over the masses of the model's range, and (in "
         "brackets) the latest first estimate in seconds of gated driving:",
         "",
-        "| published | " + " | ".join(names) + " |",
-        "|---|" + "---|" * len(names),
+        *_table_head("published", names),
     ]
     for model in models:
         cells = []
@@ -492,13 +491,8 @@ def markdown(result: Mapping[str, Any]) -> str:
     if len(names) < 2:
         return "\n".join(lines)
     estimators = list(conditions[names[0]]["table"])
-    lines += [
-        "",
-        "Worst |error| % of the acceleration windows T1-T3, per condition:",
-        "",
-        "| T1-T3 | " + " | ".join(names) + " |",
-        "|---|" + "---|" * len(names),
-    ]
+    lines += ["", "Worst |error| % of the acceleration windows T1-T3, per condition:", ""]
+    lines += _table_head("T1-T3", names)
     for est in estimators:
         cells = []
         for c in names:
@@ -515,10 +509,7 @@ def markdown(result: Mapping[str, Any]) -> str:
 
 def _table_markdown(table: Mapping[str, Any]) -> list[str]:
     names = [tw.name for tw in TEST_WINDOWS]
-    lines = [
-        "| estimator | " + " | ".join(names) + " |",
-        "|---|" + "---|" * len(names),
-    ]
+    lines = _table_head("estimator", names)
     for est, row in table.items():
         cells = []
         for n in names:
@@ -530,6 +521,11 @@ def _table_markdown(table: Mapping[str, Any]) -> list[str]:
             cells.append(cell)
         lines.append(f"| {est} | " + " | ".join(cells) + " |")
     return lines
+
+
+def _table_head(corner: str, columns: Sequence[str]) -> list[str]:
+    """A markdown table's header line and its separator."""
+    return [f"| {corner} | " + " | ".join(columns) + " |", "|---|" + "---|" * len(columns)]
 
 
 def plot(result: Mapping[str, Any], path: str | Path) -> None:
