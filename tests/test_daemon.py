@@ -7,6 +7,7 @@ import json
 import logging
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -40,10 +41,12 @@ from vlsd.j1939.ids import (
     parse_id,
 )
 from vlsd.j1939.tp import BamReassembler
-from vlsd.publish import PGN_CVW, PGN_VLSD_STATUS
+from vlsd.publish import PGN_CVW, PGN_VLSD_SOURCES, PGN_VLSD_STATUS
 from vlsd.sim.drivers import Manoeuvre
+from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+from vlsd.sim.traffic import CAB_CONTROLLER, ENGINE
 from vlsd.statefile import save_state
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -589,3 +592,30 @@ def test_another_nodes_mass_is_compared_not_taken_and_own_faults_light_the_amber
     _, bus = run_scripted(model_path, tmp_path, ScriptedBus([], end_s=2.5), state_file=str(state))
     lamp, dtcs = parse_dm1(dm1_payloads(bus)[-1])
     assert (520193, 31) in {(d.spn, d.fmi) for d in dtcs} and lamp == 0x04
+
+
+def test_sources_are_broadcast_each_period_and_no_estimate_is_logged_in_words(
+    model_path: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A truck at 40 km/h whose cab controller (0x31) sends CCVS1 too, with the brake switch
+    (speed not available there), the engine (0x00) the speed: VLSD_SOURCES names each sender
+    once a second, and the log says why there is no estimate."""
+    sensors = SensorConfig(gearbox="automated", quirks=("cab_ccvs1",))
+    run = ManoeuvreRun(
+        RunSpec(mass_kg=9000.0, seed=3, sensors=sensors, start_s=0.5),
+        Manoeuvre(40.0, 0.0, 1.0, 1.0, 8.0),
+    )
+    frames = [(t, to_message((t, can_id, data))) for t, can_id, data in run.frames()]
+    with caplog.at_level(logging.INFO, logger="vlsd.daemon"):
+        _, bus = run_scripted(model_path, tmp_path, ScriptedBus(frames, end_s=8.6))
+    sources = bus.of_pgn(PGN_VLSD_SOURCES, since_s=0.5)
+    assert 7 <= len(sources) <= 9  # one a second
+    assert all(0.9 <= b[0] - a[0] <= 1.1 for a, b in zip(sources, sources[1:], strict=False))
+    last = decode(sources[-1][1])
+    assert (last["speed_mps"], last["brake_switch"]) == (ENGINE, CAB_CONTROLLER)
+    assert bytes(sources[-1][1].data)[0] == 0x00 and bytes(sources[-1][1].data)[5] == 0x31
+    why = [r.getMessage() for r in caplog.records if r.getMessage().startswith("no estimate")]
+    assert why and all(
+        re.match(r"no estimate yet: speed never reached 60 km/h \(highest 4\d km/h\)", w)
+        for w in why
+    )
