@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import can
@@ -84,9 +85,18 @@ def _field_values(group: str) -> st.SearchStrategy[dict[str, float | None]]:
     return st.fixed_dictionaries(parts)
 
 
-@pytest.mark.parametrize("group", sorted(CODEC.groups))
-@settings(max_examples=60, deadline=None)
-@given(data=st.data())
+def _per_group(max_examples: int) -> Callable[[Callable[..., None]], Callable[..., None]]:
+    """A test run for each group of the DBC, `max_examples` times with hypothesis's `data`."""
+
+    def wrap(test: Callable[..., None]) -> Callable[..., None]:
+        test = given(data=st.data())(test)
+        test = settings(max_examples=max_examples, deadline=None)(test)
+        return pytest.mark.parametrize("group", sorted(CODEC.groups))(test)
+
+    return wrap
+
+
+@_per_group(max_examples=60)
 def test_round_trip_over_value_ranges(group: str, data: st.DataObject) -> None:
     values = data.draw(_field_values(group))
     payload = CODEC.encode(group, values)
@@ -101,9 +111,7 @@ def test_round_trip_over_value_ranges(group: str, data: st.DataObject) -> None:
             assert decoded[f.feature] == pytest.approx(v, abs=f.scale / 2 + 1e-9)
 
 
-@pytest.mark.parametrize("group", sorted(CODEC.groups))
-@settings(max_examples=30, deadline=None)
-@given(data=st.data())
+@_per_group(max_examples=30)
 def test_encode_matches_cantools_with_padding(group: str, data: st.DataObject) -> None:
     """Our packer gives cantools' bytes: unused bits 1, 'not available' as all ones."""
     values = data.draw(_field_values(group))
