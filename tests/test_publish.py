@@ -5,16 +5,18 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cantools
 import pytest
 
 from vlsd.aggregate import ACTIVATION_REASONS, Published
-from vlsd.j1939.codec import Codec
+from vlsd.j1939.codec import Codec, default_dbc_path
 from vlsd.pipeline.core import REASONS
 from vlsd.publish import (
     PGN_CVW,
     PGN_VLSD_STATUS,
     REJECTION_CODES,
     REJECTION_NOT_AVAILABLE,
+    REJECTION_OTHER,
     STATE_CODES,
     combined_rejections,
     cvw_payload,
@@ -103,3 +105,21 @@ def test_main_rejection_counts_only_what_came_since_the_last_snapshot() -> None:
     assert rejection_between(first, second) == rejection_code("window_accel_low")
     assert rejection_between(second, replace(second, samples_accepted=40)) == 0
     assert rejection_between(second, second) == REJECTION_NOT_AVAILABLE
+
+
+def test_the_dbc_value_table_names_every_code_and_implausible_reasons_send_13() -> None:
+    """VlsdMainRejection is 4 bits: 0-12 the named reasons, 13 "other", 14/15 error / not
+    available. The implausible reasons (no room left for a code of their own) send 13."""
+    db = cantools.database.load_file(str(default_dbc_path()), strict=True)
+    signal = db.get_message_by_name("VLSD_STATUS").get_signal_by_name("VlsdMainRejection")
+    choices = {code: str(name) for code, name in signal.choices.items()}
+    named = {code: reason.replace("_", " ") for reason, code in WIRE_CODES.items() if reason}
+    assert {c: n for c, n in choices.items() if 1 <= c <= 12} == named
+    assert choices[13] == "other or implausible" and choices[15] == "not available"
+    for reason in ("implausible:accel_mps2", "implausible:current_gear"):
+        assert rejection_code(reason) == REJECTION_OTHER == 13
+    assert main_rejection({"implausible:current_gear": 5, "braking": 4}, 0) == 13
+    decoded = Codec.default().decode(
+        PGN_VLSD_STATUS, 128, status_payload("no_estimate", 13, None, 0, None)
+    )
+    assert decoded is not None and decoded.values["main_rejection"] == 13.0

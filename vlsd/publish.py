@@ -33,7 +33,7 @@ REJECTION_CODES: Mapping[str, int] = {
     **{reason: 1 + k for k, reason in enumerate(REASONS)},
     **{WINDOW_PREFIX + reason: 1 + len(REASONS) + k for k, reason in enumerate(ACTIVATION_REASONS)},
 }
-REJECTION_OTHER = 13  # a reason missing from the table
+REJECTION_OTHER = 13  # a reason missing from the table: today the "implausible:*" ones
 REJECTION_NOT_AVAILABLE = 15  # no sample evaluated since the last status frame
 assert max(REJECTION_CODES.values()) < REJECTION_OTHER, "VlsdMainRejection is 4 bits"
 
