@@ -48,10 +48,16 @@ PGN_VLSD_STATUS = 0xFF50
 PGN_ADDRESS_CLAIMED = 0xEE00
 PGN_ACK = 0xE800
 PGN_REQUEST = 0xEA00
+PGN_DM1 = 0xFECA  # sent every second (J1939-73)
+PGN_TP_CM = 0xEC00
 NULL_ADDRESS = 0xFE
+DAEMON_SA = 128  # daemon_config's source address
 CVW_KG_PER_BIT = 10.0  # SPN 1585 / 1760: 10 kg/bit, offset 0 (J1939-71)
 CVW_NOT_AVAILABLE = 0xFFFF
 STATE_HELD = 3  # VlsdState in dbc/vlsd.dbc: 0 none, 1 converging, 2 converged, 3 held
+
+#: Frames with candump's receive times.
+Timed = list[tuple[float, CanFrame]]
 
 #: Environment variable naming a stand-in model while vlsd/models/N4.npz is not shipped yet.
 MODEL_ENV = "VLSD_VCAN_MODEL"
@@ -159,7 +165,7 @@ def daemon_config(
     state_file: Path | None,
     model: str | None,
     *,
-    source_address: int = 128,
+    source_address: int = DAEMON_SA,
     arbitrary: bool = True,
     name: Mapping[str, int] | None = None,
     accel_source: str | None = None,

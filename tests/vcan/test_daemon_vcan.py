@@ -26,12 +26,16 @@ from typing import Any
 
 import pytest
 from daemon_support import (
+    DAEMON_SA,
     NULL_ADDRESS,
     PGN_ACK,
     PGN_ADDRESS_CLAIMED,
     PGN_CVW,
+    PGN_DM1,
+    PGN_TP_CM,
     PGN_VLSD_STATUS,
     DaemonProcess,
+    Timed,
     TimedCandump,
     claim_frame,
     cvw_gross_kg,
@@ -48,14 +52,9 @@ from vcan_support import VCAN_CHANNEL, CanFrame, CanUtils
 
 pytestmark = pytest.mark.vcan
 
-Timed = list[tuple[float, CanFrame]]
-
-DAEMON_SA = 128
 TESTER_SA = 0xF9  # off-board diagnostic tool
 OTHER_SA = 0x81
 PGN_ENGINE_TEMPERATURE = 0xFEEE  # ET1, 65262: a group vlsd does not send
-PGN_DM1 = 0xFECA  # sent every second (J1939-73)
-PGN_TP_CM = 0xEC00
 PGN_TP_DT = 0xEB00
 CLAIM_WAIT_S = 0.25  # J1939-81: no other frame until 250 ms after an uncontested claim
 ANSWER_WITHIN_S = 0.2  # J1939-21: a Request is answered within 200 ms

@@ -26,10 +26,14 @@ from typing import Any
 import can
 import pytest
 from daemon_support import (
+    DAEMON_SA,
     PGN_ADDRESS_CLAIMED,
     PGN_CVW,
+    PGN_DM1,
+    PGN_TP_CM,
     PGN_VLSD_STATUS,
     DaemonProcess,
+    Timed,
     TimedCandump,
     claim_frame,
     daemon_config,
@@ -38,16 +42,12 @@ from daemon_support import (
     pgn_of,
     write_tiny_model,
 )
-from vcan_support import VCAN_CHANNEL, CanFrame, CanUtils, unavailable
+from vcan_support import VCAN_CHANNEL, CanUtils, unavailable
 
 from vlsd.diagnostics import parse_dm1
 
 pytestmark = pytest.mark.vcan
 
-Timed = list[tuple[float, CanFrame]]
-DAEMON_SA = 128
-PGN_TP_CM = 0xEC00
-PGN_DM1 = 0xFECA
 KERNEL_SA = 0x90
 # A NAME for the daemon and ones below / above it (J1939-81: the lower NAME wins).
 DAEMON_NAME_FIELDS = {"identity_number": 0x1000, "manufacturer_code": 0x100, "function": 0x80}
@@ -99,6 +99,22 @@ def wait_cvw(dump: TimedCandump, n: int = 1, timeout_s: float = 10.0) -> Timed:
     return dump.wait_until(lambda fs: len(of_pgn(daemon_frames(fs), PGN_CVW)) >= n, timeout_s)
 
 
+def flood_then_stop(
+    daemon: DaemonProcess, dump: TimedCandump, cangen_args: list[str], settle_s: float
+) -> Timed:
+    """After the daemon's first CVW, `cangen vcan0 -e cangen_args` to its end; `settle_s` later
+    the daemon is stopped (cleanly). Returns what candump saw."""
+    wait_cvw(dump)
+    flood = subprocess.run(
+        [tool("cangen"), VCAN_CHANNEL, "-e", *cangen_args], timeout=60, capture_output=True
+    )
+    assert flood.returncode == 0, flood.stderr
+    time.sleep(settle_s)
+    frames = dump.timed()
+    assert daemon.stop() == 0, daemon.log_tail()
+    return frames
+
+
 # -- floods (section 5)
 
 
@@ -109,19 +125,10 @@ def test_cvw_keeps_its_period_under_a_request_flood(
     seconds = 5.0
     with TimedCandump() as dump:
         daemon = start_daemon(broadcast_period_s=0.5, status_period_s=0.5)
-        wait_cvw(dump)
         # Requests from 0xF9 to us, random 3-byte payloads: random PGNs, nearly all NACKed
         n = int(seconds * 1000 / gap_ms)
-        flood = subprocess.run(
-            [tool("cangen"), VCAN_CHANNEL, "-e", "-g", str(gap_ms), "-I", "18EA80F9"]
-            + ["-L", "3", "-D", "r", "-n", str(n)],
-            timeout=60,
-            capture_output=True,
-        )
-        assert flood.returncode == 0, flood.stderr
-        time.sleep(0.3)
-        frames = dump.timed()
-        assert daemon.stop() == 0, daemon.log_tail()
+        flood = ["-g", str(gap_ms), "-I", "18EA80F9", "-L", "3", "-D", "r", "-n", str(n)]
+        frames = flood_then_stop(daemon, dump, flood, settle_s=0.3)
     requests = [t for t, f in frames if f.is_extended and f.can_id == 0x18EA80F9]
     t0, t1 = requests[0], requests[-1]
     window = between(daemon_frames(frames), t0, t1)
@@ -141,18 +148,9 @@ def test_a_claim_flood_is_defended_at_a_bounded_rate_and_cvw_goes_on(
 ) -> None:
     with TimedCandump() as dump:
         daemon = start_daemon(broadcast_period_s=0.5)
-        wait_cvw(dump)
         name = HIGHER_NAME.to_bytes(8, "little").hex()
-        flood = subprocess.run(
-            [tool("cangen"), VCAN_CHANNEL, "-e", "-g", "20", "-I", f"18EEFF{DAEMON_SA:02X}"]
-            + ["-L", "8", "-D", name, "-n", "468"],
-            timeout=60,
-            capture_output=True,
-        )
-        assert flood.returncode == 0, flood.stderr
-        time.sleep(0.5)
-        frames = dump.timed()
-        assert daemon.stop() == 0, daemon.log_tail()
+        flood = ["-g", "20", "-I", f"18EEFF{DAEMON_SA:02X}", "-L", "8", "-D", name, "-n", "468"]
+        frames = flood_then_stop(daemon, dump, flood, settle_s=0.5)
     spoofs = [t for t, f in frames if f == claim_frame(DAEMON_SA, HIGHER_NAME)]
     t0, t1 = spoofs[0], spoofs[-1]
     spoof = claim_frame(DAEMON_SA, HIGHER_NAME)  # from "our" address too
