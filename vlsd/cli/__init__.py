@@ -82,6 +82,16 @@ def require_extra(module: str, what: str) -> None:
         )
 
 
+def add_command(
+    sub: argparse._SubParsersAction, name: str, description: str | None
+) -> argparse.ArgumentParser:
+    """The parser of subcommand `name`, with its `vlsd --help` line from COMMANDS."""
+    parser: argparse.ArgumentParser = sub.add_parser(
+        name, help=COMMANDS[name][1], description=description
+    )
+    return parser
+
+
 def add_truck_option(parser: argparse.ArgumentParser) -> None:
     """`--truck PROFILE`: a shipped truck profile's name or a profile file (docs/trucks.md)."""
     parser.add_argument(

@@ -12,18 +12,14 @@ import logging.handlers
 import sys
 from typing import TYPE_CHECKING
 
-from vlsd.cli import COMMANDS, add_truck_option
+from vlsd.cli import add_command, add_truck_option
 
 if TYPE_CHECKING:
     from vlsd.aggregate import Published
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "demo",
-        help=COMMANDS["demo"][1],
-        description=__doc__,
-    )
+    p = add_command(sub, "demo", __doc__)
     p.add_argument("--mass-kg", type=float, help="truck mass (default: a random load)")
     p.add_argument("--seed", type=int, help="seed for the load and the simulation")
     p.add_argument("--rate", type=float, default=25.0, help="speed factor against real time")

@@ -6,15 +6,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from vlsd.cli import COMMANDS, add_truck_option, reference_truck_only, require_extra
+from vlsd.cli import add_command, add_truck_option, reference_truck_only, require_extra
 from vlsd.errors import UsageError
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "evaluate",
-        help=COMMANDS["evaluate"][1],
-        description="Simulate the tailored WLTC class 2 at 21 masses (curb + 0..4000 kg), cut "
+        "Simulate the tailored WLTC class 2 at 21 masses (curb + 0..4000 kg), cut "
         "the windows T1-T6 and report, per network, the max |error| in each window over its "
         "mass range, for the LSTM and the RLS baselines, and the published estimate's worst "
         "error, on each road and wind condition. Writes evaluation.{md,json,png}.",

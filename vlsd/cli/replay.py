@@ -25,7 +25,7 @@ import can
 from vlsd import models
 from vlsd.aggregate import Published
 from vlsd.calibration import calibration_for
-from vlsd.cli import COMMANDS, add_truck_option, require_extra
+from vlsd.cli import add_command, add_truck_option, require_extra
 from vlsd.errors import DataError, UsageError, check_writable
 from vlsd.logs import log_format
 from vlsd.model.file import read_metadata
@@ -38,10 +38,10 @@ from vlsd.truck.profile import check_model_profile, load_profile
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "replay",
-        help=COMMANDS["replay"][1],
-        description="Feed a recorded log (candump, ASC, BLF, TRC, MF4) through the daemon's "
+        "Feed a recorded log (candump, ASC, BLF, TRC, MF4) through the daemon's "
         "pipeline, model and aggregation, as fast as it reads, and report every published "
         "estimate and why there is or is no estimate.",
     )

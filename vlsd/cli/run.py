@@ -8,7 +8,7 @@ import socket
 import sys
 from dataclasses import replace
 
-from vlsd.cli import COMMANDS
+from vlsd.cli import add_command
 from vlsd.config import DaemonConfig, check_state_file, load_config, parse_config
 from vlsd.errors import ConfigError, VlsdError
 
@@ -17,10 +17,10 @@ ON_A_DEV_MACHINE = "on a development machine: -i virtual -c test --state-file no
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "run",
-        help=COMMANDS["run"][1],
-        description="Listen to a truck's J1939 bus, estimate the vehicle mass and broadcast it "
+        "Listen to a truck's J1939 bus, estimate the vehicle mass and broadcast it "
         "(CVW, PGN 65136, and VLSD_STATUS). Settings come from --config only (no "
         "/etc/can.conf, no CAN_* variables); the options below override them for quick use.",
     )
