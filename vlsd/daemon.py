@@ -113,11 +113,7 @@ def receive_filters(accel_source: str, codec: Codec | None = None) -> list[dict[
     codec = codec or Codec.default()
     filters = [
         {"can_id": codec.group(n).pgn << 8, "can_mask": PDU2_MASK, "extended": True}
-        for n in groups_read(accel_source)
-    ]
-    filters += [
-        {"can_id": codec.group(n).pgn << 8, "can_mask": PDU2_MASK, "extended": True}
-        for n in OTHER_MASS_GROUPS
+        for n in (*groups_read(accel_source), *OTHER_MASS_GROUPS)
     ]
     filters += [{"can_id": pgn << 8, "can_mask": PDU1_MASK, "extended": True} for pgn in PDU1_READ]
     return filters
