@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from vlsd.j1939.codec import Codec
+from vlsd.j1939.codec import Codec, Group
 from vlsd.j1939.ids import PGN_TP_CM, PGN_TP_DT, is_pdu1
 from vlsd.j1939.tp import BamReassembler
 from vlsd.pipeline.config import PipelineConfig
@@ -43,11 +43,12 @@ class Pipeline:
         tracked = dict(TRACKED)
         if cfg.accel_source in ACCEL_GROUPS:
             tracked[(ACCEL_GROUPS[cfg.accel_source], "accel_mps2")] = "accel_mps2"
-        # pgn -> (group, [(codec feature, signal name)])
-        self._routes: dict[int, tuple[str, list[tuple[str, str]]]] = {}
+        # pgn -> (group, its configured source or None, [(codec feature, signal name)])
+        self._routes: dict[int, tuple[Group, int | None, list[tuple[str, str]]]] = {}
         for (group, feature), name in tracked.items():
             g = self.codec.group(group)
-            self._routes.setdefault(g.pgn, (group, []))[1].append((feature, name))
+            route = self._routes.setdefault(g.pgn, (g, cfg.sources.get(group), []))
+            route[2].append((feature, name))
         self._ec1 = self.codec.group("EC1")
         self._counters: Counter[str] = Counter()  # per-frame trouble and events
         groups = {name: group for (group, _), name in tracked.items()}
@@ -116,12 +117,10 @@ class Pipeline:
         if route is None:
             self._counters["other_pgn"] += 1
             return
-        group, fields = route
-        sa_only = self.config.sources.get(group)
+        g, sa_only, fields = route
         if sa_only is not None and sa != sa_only:
             self._counters["other_source"] += 1
             return
-        g = self.codec.groups[group]
         if len(data) < g.length:
             self._counters["short_frame"] += 1
         values = self.codec.decode_payload(g, data)
