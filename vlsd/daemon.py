@@ -394,7 +394,6 @@ class Daemon:
                 tx = node.on_frame(now, msg.arbitration_id, bytes(msg.data))
                 self._other_mass(now, msg, node)
             records = session.feed(msg)
-            published = [p for _, p in records]
             if records and self._empty_watch is not None:
                 self._empty_watch.after_windows(session, records)
         except Exception:  # a bug on odd data must not take the sensor down: count it
@@ -403,9 +402,9 @@ class Daemon:
             if n == 1 or n % 1000 == 0:
                 log.exception("frame %r raised (%d so far); frame ignored", msg, n)
             return tx
-        for p in published:
+        for _, p in records:
             self._publish(p, node)
-        if published and not self._torque_checked:
+        if records and not self._torque_checked:
             self._check_reference_torque(session.stats())
         return tx
 
