@@ -137,9 +137,9 @@ class OtherMass:
             return self._cvw[1], self._cvw[2]
         best: tuple[int, float] | None = None
         for sa, axles in self._axles.items():
-            fresh = [kg for t, kg in axles.values() if t_s - t <= OTHER_MASS_STALE_S]
-            if fresh and sum(fresh) > 0 and (best is None or sum(fresh) > best[1]):
-                best = (sa, sum(fresh))
+            total = sum(kg for t, kg in axles.values() if t_s - t <= OTHER_MASS_STALE_S)
+            if total > 0 and (best is None or total > best[1]):
+                best = (sa, total)
         return best
 
 
