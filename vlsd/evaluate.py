@@ -28,7 +28,6 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-import can
 import numpy as np
 
 from vlsd.dataset import road_and_wind_spec
@@ -38,6 +37,7 @@ from vlsd.progress import Progress
 from vlsd.rls import RlsMassEstimator, RlsMassGradeEstimator
 from vlsd.session import Session
 from vlsd.sim.cycle import TEST_WINDOWS
+from vlsd.sim.output import to_message
 from vlsd.sim.scenario import CycleRun
 from vlsd.truck import REFERENCE_TRUCK
 
@@ -149,7 +149,7 @@ def condition_cycle(
                     found[key][name] = TestWindow(mass_kg, name, w.x, tuple(sorted(w.flags)), "")
         if not sessions:
             continue
-        msg = can.Message(timestamp=t_s, arbitration_id=can_id, data=data, is_extended_id=True)
+        msg = to_message((t_s, can_id, data))
         for name, session in sessions.items():
             for _estimate, pub in session.feed(msg):
                 _note(runs[name], session, pub.mass_kg, t_s - spec.start_s)
