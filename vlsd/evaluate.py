@@ -496,9 +496,8 @@ def markdown(result: Mapping[str, Any]) -> str:
     for est in estimators:
         cells = []
         for c in names:
-            row = conditions[c]["table"].get(est, {})
-            worst = [row[t]["max_abs_error_pct"] for t in ("T1", "T2", "T3") if t in row]
-            cells.append("–" if not worst or None in worst else f"{max(worst):.2f}")
+            worst = _t13_worst(conditions[c]["table"].get(est, {}))
+            cells.append("–" if worst is None else f"{worst:.2f}")
         lines.append(f"| {est} (T1-T3) | " + " | ".join(cells) + " |")
     for c in names:
         cond = conditions[c]
@@ -521,6 +520,12 @@ def _table_markdown(table: Mapping[str, Any]) -> list[str]:
             cells.append(cell)
         lines.append(f"| {est} | " + " | ".join(cells) + " |")
     return lines
+
+
+def _t13_worst(row: Mapping[str, Any]) -> float | None:
+    """An estimator's worst error over the acceleration windows T1-T3 (None: one is unscored)."""
+    worst = [row[t]["max_abs_error_pct"] for t in ("T1", "T2", "T3") if t in row]
+    return None if not worst or None in worst else max(worst)
 
 
 def _table_head(corner: str, columns: Sequence[str]) -> list[str]:
@@ -572,9 +577,8 @@ def plot_conditions(result: Mapping[str, Any], path: str | Path) -> None:
         t13 = []
         pub = []
         for c in names:
-            row = conditions[c]["table"][name]
-            vals = [row[t]["max_abs_error_pct"] for t in ("T1", "T2", "T3")]
-            t13.append(np.nan if None in vals else max(vals))
+            worst = _t13_worst(conditions[c]["table"][name])
+            t13.append(np.nan if worst is None else worst)
             p = conditions[c]["published"].get(name, {}).get("worst_pct")
             pub.append(np.nan if p is None else p)
         ax.bar(x - 0.2, t13, 0.4, label="T1-T3 worst")
