@@ -14,7 +14,7 @@ import traceback
 from typing import TYPE_CHECKING, Any
 
 from vlsd import __version__
-from vlsd.errors import UsageError, VlsdError
+from vlsd.errors import DataError, UsageError, VlsdError
 
 if TYPE_CHECKING:
     from vlsd.truck.profile import TruckProfile
@@ -100,6 +100,21 @@ def add_truck_option(parser: argparse.ArgumentParser) -> None:
         default="class2-rigid",
         help="truck profile: class2-rigid (default), class5-tractor, or a profile file",
     )
+
+
+def chosen_model(given: str | None) -> str:
+    """`--model`'s path, or the packaged default model's when none is given."""
+    if given is not None:
+        return given
+    from vlsd import models
+
+    path = models.shipped()
+    if not path.is_file():
+        raise DataError(
+            f"no model: expected the packaged vlsd/models/{path.name}, but it is not "
+            "installed; give --model PATH"
+        )
+    return str(path)
 
 
 def reference_truck_only(spec: str, command: str) -> TruckProfile:

@@ -21,7 +21,7 @@ from vlsd.calibration import (
     fit,
     save_calibration,
 )
-from vlsd.cli import COMMANDS, add_truck_option
+from vlsd.cli import COMMANDS, add_truck_option, chosen_model
 from vlsd.errors import DataError, UsageError, check_writable
 from vlsd.logs import log_format
 from vlsd.model import load_model
@@ -104,11 +104,10 @@ def _trips_wanted(args: argparse.Namespace, curb_mass_kg: float) -> list[tuple[s
 
 
 def _do_calibrate(args: argparse.Namespace) -> int:
-    from vlsd.cli.replay import _model_path
 
     check_writable(args.output)
     profile = load_profile(args.truck)
-    model_path = _model_path(args.model)
+    model_path = chosen_model(args.model)
     model = load_model(model_path)
     check_model_profile(model.metadata, profile, f"model {model_path}")
     config = PipelineConfig.for_model(model.metadata, reference_torque_nm=args.reference_torque_nm)

@@ -15,7 +15,7 @@ import importlib.util
 import time
 from typing import Any
 
-from vlsd.cli import COMMANDS
+from vlsd.cli import COMMANDS, chosen_model
 from vlsd.errors import UsageError, check_writable
 from vlsd.truck import REFERENCE_TRUCK
 
@@ -68,12 +68,11 @@ def _workers(text: str) -> int:
 
 
 def _job(model: str | None) -> Any:
-    from vlsd.cli.replay import _model_path
     from vlsd.fleet.trips import FleetJob
     from vlsd.model.file import read_metadata
     from vlsd.pipeline.config import PipelineConfig
 
-    path = _model_path(model)
+    path = chosen_model(model)
     try:
         config = PipelineConfig.for_model(read_metadata(path), reference_torque_nm=None)
     except ValueError as exc:

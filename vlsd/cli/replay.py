@@ -25,8 +25,8 @@ import can
 from vlsd import models
 from vlsd.aggregate import Published
 from vlsd.calibration import calibration_for
-from vlsd.cli import add_command, add_truck_option, require_extra
-from vlsd.errors import DataError, UsageError, check_writable
+from vlsd.cli import add_command, add_truck_option, chosen_model, require_extra
+from vlsd.errors import UsageError, check_writable
 from vlsd.logs import log_format
 from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import ACCEL_SOURCES, GEARBOXES, PipelineConfig
@@ -90,18 +90,6 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_do_replay)
 
 
-def _model_path(given: str | None) -> str:
-    if given is not None:
-        return given
-    path = models.shipped()
-    if not path.is_file():
-        raise DataError(
-            f"no model: expected the packaged vlsd/models/{path.name}, but it is not "
-            "installed; give --model PATH"
-        )
-    return str(path)
-
-
 def _truck_settings(args: argparse.Namespace) -> dict[str, Any]:
     """Sources, gearbox and reference torque from --config's truck section, then --source and
     --gearbox over them."""
@@ -159,7 +147,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     if fmt == ".mf4":
         require_extra("asammdf", f"log {args.file}: reading MF4")
     with ExitStack() as stack:
-        model_path = _model_path(args.model)
+        model_path = chosen_model(args.model)
         overrides: dict[str, Any] = {"reference_torque_nm": args.reference_torque_nm}
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source
