@@ -138,7 +138,8 @@ class Pipeline:
         return value if value is not None else self.config.reference_torque_nm
 
     def _sample(self, t: float) -> Window | None:
-        failing = self._gate.check(t, self.reference_torque() is not None)
+        ref = self.reference_torque()
+        failing = self._gate.check(t, ref is not None)
         flag = ""
         reason = failing[0] if failing else None
         if reason is not None and reason in self.config.flag_only:
@@ -150,7 +151,6 @@ class Pipeline:
             self._buffer.end()
             return None
         sig = self._signals.by_name
-        ref = self.reference_torque()
         assert ref is not None
         row = (
             sig["speed_mps"].value,
