@@ -309,7 +309,7 @@ class Daemon:
             PRIORITY_STATUS,
             self.config.status_period_s,
         )
-        no_sources = Codec.default().encode("VLSD_SOURCES", {})
+        no_sources = self._codec.encode("VLSD_SOURCES", {})
         node.add_group(PGN_VLSD_SOURCES, no_sources, PRIORITY_STATUS, self.config.status_period_s)
         nothing_yet = self.diagnostics.update(self.clock(), {}, 0, None, nothing_received=True)
         dm1 = dm1_payload(nothing_yet, amber=self.diagnostics.amber())
