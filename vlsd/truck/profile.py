@@ -113,9 +113,7 @@ def _num(
     """A required number (or `default` when absent) in lo..hi."""
     if default is None:
         _missing(sec, key, "a number")
-    value = sec.number(key, default, lo, hi, lo_open)
-    assert value is not None
-    return value
+    return sec.real(key, 0.0 if default is None else default, lo, hi, lo_open)
 
 
 def _int(sec: _Section, key: str, lo: int, hi: int, default: int | None = None) -> int:
