@@ -267,8 +267,7 @@ class Node:
         if t_s >= self._cannot_claim_due_s:
             self._cannot_claim_due_s = math.inf
             self.counters["cannot_claims_sent"] += 1
-            name_bytes = self.name.to_bytes(8, "little")
-            out.append(Tx(build_id(PGN_ADDRESS_CLAIMED, NULL_ADDRESS, PRIORITY_CLAIM), name_bytes))
+            out.append(self._claim_frame(NULL_ADDRESS))
         if self.state == CLAIMING and t_s >= self._claim_deadline_s:
             self.state = CLAIMED
             self._failures = 0
@@ -314,8 +313,12 @@ class Node:
         if self.state == CLAIMING and self._claim_deadline_s == math.inf:
             self._claim_deadline_s = t_s + CLAIM_WAIT_S
         self.counters["claims_sent"] += 1
+        return self._claim_frame(self.address)
+
+    def _claim_frame(self, sa: int) -> Tx:
+        """Address Claimed from `sa` (NULL_ADDRESS: Cannot Claim), carrying our NAME."""
         name_bytes = self.name.to_bytes(8, "little")
-        return Tx(build_id(PGN_ADDRESS_CLAIMED, self.address, PRIORITY_CLAIM), name_bytes)
+        return Tx(build_id(PGN_ADDRESS_CLAIMED, sa, PRIORITY_CLAIM), name_bytes)
 
     def _defend(self, t_s: float) -> None:
         """Our claim again, at most once per CLAIM_DEFENCE_INTERVAL_S."""
