@@ -23,7 +23,8 @@ from vlsd.pipeline.config import PipelineConfig
 from vlsd.session import Session, SessionStats, WindowEstimate, physical_reasons
 
 
-def _round(value: float | None, digits: int) -> float | None:
+def finite_round(value: float | None, digits: int) -> float | None:
+    """`value` rounded; None for none, NaN or infinity (JSON has no NaN)."""
     return None if value is None or not math.isfinite(value) else round(value, digits)
 
 
@@ -31,12 +32,12 @@ def window_record(estimate: WindowEstimate, published: Published) -> dict[str, A
     """One window as a `--json` line."""
     return {
         "t_s": round(estimate.t_end_s, 3),
-        "mass_kg": _round(published.mass_kg, 1),
-        "spread_kg": _round(published.spread_kg, 1),
+        "mass_kg": finite_round(published.mass_kg, 1),
+        "spread_kg": finite_round(published.spread_kg, 1),
         "state": published.state,
         "windows_used": published.windows_used,
         "distinct_windows": published.distinct_windows,
-        "window_mass_kg": _round(estimate.mass_kg, 1),
+        "window_mass_kg": finite_round(estimate.mass_kg, 1),
         "window_used": estimate.reason is None,
         "window_reason": estimate.reason,
     }
@@ -144,8 +145,8 @@ def summarise(
         "events": dict(stats.events),
         "reference_torque_nm": stats.reference_torque_nm,
         "reference_torque_source": stats.reference_torque_source,
-        "mass_kg": _round(final.mass_kg, 1),
-        "spread_kg": _round(final.spread_kg, 1),
+        "mass_kg": finite_round(final.mass_kg, 1),
+        "spread_kg": finite_round(final.spread_kg, 1),
         "state": final.state,
         "reason": explain(stats, config, read["frames"]),
         "reason_text": "; ".join(physical_reasons(stats, config)),
@@ -219,6 +220,7 @@ def read_truth(log_path: str | Path, t0: float | None) -> tuple[list[float], lis
 __all__ = [
     "Replay",
     "explain",
+    "finite_round",
     "physical_reasons",
     "read_truth",
     "replay_log",

@@ -39,7 +39,7 @@ from vlsd.j1939.ids import PGN_ADDRESS_CLAIMED, PGN_TP_CM, PGN_TP_DT
 from vlsd.j1939.tp import BamReassembler
 from vlsd.pipeline.config import PipelineConfig
 from vlsd.pipeline.core import BACKWARD_TOLERANCE_S
-from vlsd.replay import Replay, explain, replay_log
+from vlsd.replay import Replay, explain, finite_round, replay_log
 from vlsd.session import Session, SessionStats
 
 TRIP_GAP_S = 60.0  # the logger quiet this long: the truck was switched off (a power cycle)
@@ -194,10 +194,6 @@ def vin_of(payload: bytes) -> str | None:
     return text if text and text.isprintable() else None
 
 
-def _round(value: float | None, digits: int = 1) -> float | None:
-    return None if value is None or not math.isfinite(value) else round(value, digits)
-
-
 def _within(end: SessionStats, start: SessionStats, published: Published) -> SessionStats:
     """The counts of one trip: `end` less `start`, with the trip's published estimate."""
     return dataclasses.replace(
@@ -233,8 +229,8 @@ def _row(
         "ended_by": trip.ended_by,
         "frames": trip.messages,
         "distance_km": round(trip.distance_m / 1000.0, 3),
-        "mass_kg": _round(published.mass_kg),
-        "spread_kg": _round(published.spread_kg),
+        "mass_kg": finite_round(published.mass_kg, 1),
+        "spread_kg": finite_round(published.spread_kg, 1),
         "state": published.state,
         "windows": trip.windows,
         "windows_used": trip.windows_used,
