@@ -111,15 +111,13 @@ BUS_OFF = "bus-off"
 
 
 class BusHealth:
-    """The CAN controller's state from its error frames, and a count of them."""
+    """The CAN controller's state from its error frames."""
 
     def __init__(self) -> None:
         self.state = ERROR_ACTIVE
-        self.error_frames = 0
 
     def feed(self, msg: can.Message) -> str | None:
         """Take one error frame; the new state when this frame changes it, else None."""
-        self.error_frames += 1
         cls = msg.arbitration_id
         data = bytes(msg.data)
         new = self.state
