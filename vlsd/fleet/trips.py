@@ -101,9 +101,8 @@ class _Watch:
 
     def __post_init__(self) -> None:
         ccvs1 = Codec.default().group("CCVS1")
-        speed = ccvs1.field("speed_mps")
         self._speed_pgn = ccvs1.pgn
-        self._speed = (speed.start, speed.mask, speed.scale, speed.offset, speed.max_valid)
+        self._speed = ccvs1.field("speed_mps").packed()[1:]
         self._tp = BamReassembler()
         self._stops = 0
         self._next_check = -math.inf
