@@ -45,6 +45,7 @@ TEST_MASSES = tuple(REFERENCE_TRUCK.curb_mass_kg + 200.0 * k for k in range(21))
 FLAGGED = ("braking", "speed_low", "speed_high")
 # The issue's conditions, in its order; `vlsd evaluate --conditions` defaults to all of them.
 CONDITIONS = ("flat", "hills1.5", "hills3", "grade+2", "grade-2", "head5", "tail5")
+ACCEL_KEY = "accelerometer"  # key of the pipeline whose acceleration is VDC2's accelerometer
 ROAD_SEED_OFFSET = 7_000_001  # evaluation roads and winds: never a training run's seed
 HILL_WAVELENGTHS_M = (500.0, 1500.0)  # each test cycle's hills: a wavelength drawn in this range
 _CONDITION = re.compile(r"^(flat|hills|grade|head|tail|gusts)([-+]?\d+(?:\.\d+)?)?$")
@@ -439,9 +440,6 @@ def evaluate_conditions(
         "gate": top["gate"],
         "conditions": per_condition,
     }
-
-
-ACCEL_KEY = "accelerometer"
 
 
 def _hills_text(road: str) -> str:
