@@ -8,7 +8,7 @@ signal (signals.py), the 10 Hz grid and the windows (windows.py), and the gate (
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from vlsd.j1939.codec import Codec, Group
 from vlsd.j1939.ids import PGN_TP_CM, PGN_TP_DT, is_pdu1
@@ -43,12 +43,17 @@ class Pipeline:
         tracked = dict(TRACKED)
         if cfg.accel_source in ACCEL_GROUPS:
             tracked[(ACCEL_GROUPS[cfg.accel_source], "accel_mps2")] = "accel_mps2"
-        # pgn -> (group, its configured source or None, [(codec feature, signal name)])
-        self._routes: dict[int, tuple[Group, int | None, list[tuple[str, str]]]] = {}
+        by_group: dict[str, list[tuple[str, str]]] = {}  # group -> [(codec feature, signal)]
         for (group, feature), name in tracked.items():
+            by_group.setdefault(group, []).append((feature, name))
+        # pgn -> (group cut down to the fields read, so a frame decodes only those; its
+        # configured source or None; [(codec feature, signal name)])
+        self._routes: dict[int, tuple[Group, int | None, list[tuple[str, str]]]] = {}
+        for group, fields in by_group.items():
             g = self.codec.group(group)
-            route = self._routes.setdefault(g.pgn, (g, cfg.sources.get(group), []))
-            route[2].append((feature, name))
+            read = {feature for feature, _ in fields}
+            kept = replace(g, fields=tuple(f for f in g.fields if f.feature in read))
+            self._routes[g.pgn] = (kept, cfg.sources.get(group), fields)
         self._ec1 = self.codec.group("EC1")
         self._counters: Counter[str] = Counter()  # per-frame trouble and events
         groups = {name: group for (group, _), name in tracked.items()}
