@@ -33,9 +33,10 @@ TRACKED = {
     ("ETC2", "current_gear"): "current_gear",
 }
 ACCEL_GROUPS = {"vdc2": "VDC2", "accs": "ACCS"}  # accel_source -> its group ("wheel": CCVS1)
+TRACKED_GROUPS = tuple(dict.fromkeys(group for group, _ in TRACKED))  # each once, in order
 # Every single-frame group the pipeline may read: the daemon's receive filters and the config's
 # `sources` keys are drawn from this one list.
-SOURCE_GROUPS = (*dict.fromkeys(group for group, _ in TRACKED), *ACCEL_GROUPS.values())
+SOURCE_GROUPS = (*TRACKED_GROUPS, *ACCEL_GROUPS.values())
 # The signals `sources` may name one by one, besides the groups (reference torque: EC1's SPN 544).
 SOURCE_SIGNALS = (*TRACKED.values(), "accel_mps2", "reference_torque")
 
@@ -56,7 +57,7 @@ def groups_read(accel_source: str) -> tuple[str, ...]:
     """The single-frame groups a pipeline with this acceleration source reads (EC1, which
     arrives by transport protocol, aside)."""
     extra = (ACCEL_GROUPS[accel_source],) if accel_source in ACCEL_GROUPS else ()
-    return (*dict.fromkeys(group for group, _ in TRACKED), *extra)
+    return (*TRACKED_GROUPS, *extra)
 
 
 def source_key(sources: dict[str, int], group: str, name: str) -> int | None:
