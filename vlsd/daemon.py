@@ -362,14 +362,15 @@ class Daemon:
                 log.error("bus receive failed: %s", exc)
                 return EX_IOERR
             now = clock()
-            tx: list[Tx] = []
-            if msg is not None:
-                self.stats.frames += 1
-                tx += self._on_message(msg, now, session, node)
+            # Refresh the periodic groups before the node may send them: on_frame polls too.
             if now >= node.group_due_s(PGN_DM1):
                 self._refresh_dm1(now, session, node)
             if now >= node.group_due_s(PGN_VLSD_STATUS):
                 self._refresh_status(session, node)
+            tx: list[Tx] = []
+            if msg is not None:
+                self.stats.frames += 1
+                tx += self._on_message(msg, now, session, node)
             tx += node.poll(now)
             if tx and not self._send(tx):
                 return EX_IOERR
