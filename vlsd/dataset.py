@@ -30,7 +30,7 @@ from vlsd.truck import REFERENCE_TRUCK
 
 CURB_KG = REFERENCE_TRUCK.curb_mass_kg
 VALIDATION_EVERY = 8  # 1 run in 8 -> 495 of 3,960, as in the paper
-CONDITIONS = ("flat", "random")
+CONDITIONS = ("flat", "random", "roads")
 
 
 def range_masses(range_t: float, count: int = 9) -> list[float]:
@@ -57,6 +57,8 @@ class DatasetSpec:
     sensors: SensorConfig = field(default_factory=SensorConfig)
     # "flat": the paper's flat road in still air. "random": each run on its own road and wind
     # (`run_conditions`), so the network cannot take "flat and calm" as a prior (issue 9).
+    # "roads": random roads as "random", in still air (a window cannot tell a steady wind from
+    # mass; the published estimate's trip fit does, vlsd.tripfit).
     conditions: str = "flat"
 
     def __post_init__(self) -> None:
@@ -71,7 +73,7 @@ class DatasetSpec:
         "random": a constant grade within +-5 % (the motorway design limit), rolling hills of
         1-4 % amplitude and 300-2,000 m wavelength, or flat, each a third of the runs; then calm
         air, a constant head or tail wind up to 8 m/s, or gusts (mean up to +-6 m/s, sigma
-        0.5-2 m/s), each a third."""
+        0.5-2 m/s), each a third. "roads": the same roads, in calm air."""
         if self.conditions == "flat":
             return "flat", "calm"
         rng = random.Random(f"conditions:{self.seed}:{k}")
@@ -83,7 +85,7 @@ class DatasetSpec:
         else:
             road = "flat"
         kind = rng.randrange(3)
-        if kind == 0:
+        if kind == 0 or self.conditions == "roads":
             wind = "calm"
         elif kind == 1:
             v = rng.uniform(-8.0, 8.0)

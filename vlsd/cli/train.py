@@ -40,10 +40,11 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     add_truck_option(p)
     p.add_argument(
         "--conditions",
-        choices=("flat", "random"),
+        choices=("flat", "random", "roads"),
         default="flat",
         help="flat: the paper's flat road in still air; random: every run on its own random "
-        "grade, hills and wind (vlsd.dataset.DatasetSpec.run_conditions)",
+        "grade, hills and wind (vlsd.dataset.DatasetSpec.run_conditions); roads: random "
+        "grades and hills in still air",
     )
     p.add_argument("--workers", type=int, default=None, help="simulation processes")
     p.add_argument("--no-progress", action="store_true")
