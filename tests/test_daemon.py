@@ -619,3 +619,36 @@ def test_sources_are_broadcast_each_period_and_no_estimate_is_logged_in_words(
         re.match(r"no estimate yet: speed never reached 60 km/h \(highest 4\d km/h\)", w)
         for w in why
     )
+
+
+class BusyBus(ScriptedBus):
+    """A full bus: a frame is always waiting, so recv returns the next one at once whatever
+    the timeout, and a periodic group's due time is always passed by a frame arriving."""
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        if self._next >= len(self.frames):
+            return super().recv(timeout)
+        t, msg = self.frames[self._next]
+        self._next += 1
+        self.now_s = max(self.now_s, t)
+        msg.timestamp = self.now_s
+        return msg
+
+
+def test_periodic_groups_sent_on_a_frame_carry_this_periods_data(
+    model_path: Path, tmp_path: Path
+) -> None:
+    """The node sends due groups from on_frame too: on a bus where a frame is always waiting,
+    VLSD_SOURCES and DM1 must be refreshed before the frame reaches the node, else each carries
+    the data of a period before (here: never refreshed at all)."""
+    run = ManoeuvreRun(
+        RunSpec(mass_kg=9000.0, seed=3, start_s=0.5), Manoeuvre(40.0, 0.0, 1.0, 1.0, 6.0)
+    )
+    frames = [(t, to_message((t, can_id, data))) for t, can_id, data in run.frames()]
+    _, bus = run_scripted(model_path, tmp_path, BusyBus(frames, end_s=6.6))
+    sources = bus.of_pgn(PGN_VLSD_SOURCES, since_s=1.6)
+    assert len(sources) >= 4
+    assert all(decode(m)["speed_mps"] == ENGINE for _, m in sources)
+    received = [{(d.spn, d.fmi) for d in parse_dm1(p)[1]} for p in dm1_payloads(bus, 1.6)]
+    assert len(received) >= 4
+    assert all((190, 9) not in codes for codes in received)  # engine speed is arriving
