@@ -7,6 +7,8 @@ from __future__ import annotations
 import argparse
 import io
 import logging
+import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -114,6 +116,35 @@ def test_debug_keeps_the_exit_code_and_shows_the_traceback(tmp_path: Path) -> No
     assert plain.returncode == debug.returncode == EX_CONFIG
     assert "Traceback" not in plain.stderr and "Traceback" in debug.stderr
     assert debug.stderr.strip().splitlines()[-1] == plain.stderr.strip()
+
+
+@pytest.mark.parametrize("command", ["replay --plot", "fleet replay"])
+def test_no_library_log_lines_on_stderr(tmp_path: Path, command: str) -> None:
+    """Imported after the logging set-up, numexpr (its thread count) and a fresh matplotlib (its
+    font cache built) log at INFO: none of their lines reach the user's stderr."""
+    if command == "fleet replay":
+        pytest.importorskip("pyarrow")
+    (tmp_path / "logs").mkdir()
+    log = tmp_path / "logs" / "idle.log"
+    log.write_text(candump(300))
+    argv = {
+        "replay --plot": ["replay", str(log), "--plot", str(tmp_path / "idle.png")],
+        "fleet replay": ["fleet", "replay", str(log.parent), "-o", str(tmp_path / "t.parquet")],
+    }[command]
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMEXPR_", "OMP_"))}
+    env["MPLCONFIGDIR"] = str(tmp_path / "mpl")  # no font cache yet
+    result = subprocess.run(
+        [sys.executable, "-m", "vlsd", *argv],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+        env=env,
+        cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr
+    noise = [line for line in result.stderr.splitlines() if re.search("matplotlib|numexpr", line)]
+    assert noise == []
 
 
 @pytest.fixture(scope="module")
