@@ -241,6 +241,24 @@ CASES = [
         frames=N_FRAMES,
     ),
     Case(
+        "log-stdin-zeros",  # binary, no line end: refused at once, never held whole
+        ("replay", "--json", "-"),
+        files(),
+        EX_DATAERR,
+        ("standard input", "expected a CAN log", "longer than 65536 characters"),
+        stdin="\0" * 10_000_000,
+    ),
+    Case(
+        "log-stdin-zeros-between-frames",  # after the first lines: one bad line, read past
+        ("replay", "--json", "-"),
+        files(),
+        0,
+        (),
+        stdin=candump_lines() + "\0" * 10_000_000 + "\n" + candump_lines(),
+        frames=2 * N_FRAMES,
+        counts=(("bad_lines", 1),),
+    ),
+    Case(
         "log-is-a-folder",
         ("replay", "{tmp}/logs"),
         files(logs="dir"),

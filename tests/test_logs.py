@@ -5,9 +5,13 @@ from __future__ import annotations
 import gzip
 import io
 import logging
+import os
 import sys
+import threading
+import tracemalloc
 from collections import Counter
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import can
@@ -249,12 +253,9 @@ class Pipe:
         self.lines = iter(lines)
         self.taken = 0
 
-    def __iter__(self) -> Iterator[str]:
-        return self
-
-    def __next__(self) -> str:
-        line = next(self.lines)
-        self.taken += 1
+    def readline(self, size: int = -1) -> str:
+        line = next(self.lines, "")
+        self.taken += bool(line)
         return line
 
 
@@ -327,3 +328,74 @@ def test_trc_bus_error_records_are_counted_not_logged(
     assert stats["bus_errors"] == 3
     assert not [r for r in caplog.records if r.name.startswith("can.")]
     assert not logging.getLogger("can.io.trc").filters  # the filter goes with the reader
+
+
+def pipe_of(chunks: list[bytes]) -> tuple[io.TextIOWrapper, threading.Thread]:
+    """A real pipe, read as strict UTF-8 text, that a thread fills with `chunks` (stopping if
+    the reader goes away)."""
+    read_fd, write_fd = os.pipe()
+
+    def fill() -> None:
+        with open(write_fd, "wb") as out:
+            try:
+                for chunk in chunks:
+                    out.write(chunk)
+            except BrokenPipeError:
+                pass
+
+    writer = threading.Thread(target=fill, daemon=True)
+    writer.start()
+    return io.TextIOWrapper(open(read_fd, "rb"), encoding="utf-8", errors="strict"), writer
+
+
+@contextmanager
+def peak_memory() -> Iterator[list[int]]:
+    """The peak of Python's allocations in the block, in bytes (appended on leaving it)."""
+    peak: list[int] = []
+    tracemalloc.start()
+    try:
+        yield peak
+    finally:
+        peak.append(tracemalloc.get_traced_memory()[1])
+        tracemalloc.stop()
+
+
+MIB_OF_ZEROS = [bytes(1 << 20)] * 10  # 10 MiB, no line end
+
+
+def test_binary_standard_input_is_refused_without_holding_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    stdin, writer = pipe_of(MIB_OF_ZEROS)
+    monkeypatch.setattr(sys, "stdin", stdin)
+
+    with (
+        peak_memory() as peak,
+        pytest.raises(DataError, match="standard input: expected a CAN log .* longer than"),
+    ):
+        read_log("-")
+    assert peak[0] < 2 << 20  # a line is read 64 Ki characters at a time
+    stdin.close()
+    writer.join(10.0)
+
+
+def test_binary_garbage_between_frames_is_one_bad_line_read_past(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """After the first lines, standard input and a file alike: 10 MiB of zeros and invalid
+    UTF-8 with no line end count as one bad line, and the frames after it are read."""
+    sent = messages()
+    write_candump_l(tmp_path / "x.log", sent)
+    text = (tmp_path / "x.log").read_bytes()
+    chunks = [text, *MIB_OF_ZEROS, b"\xff\xfe" * 1000, b"\n", text]
+    (tmp_path / "dirty.log").write_bytes(b"".join(chunks))
+    stdin, writer = pipe_of(chunks)
+    monkeypatch.setattr(sys, "stdin", stdin)
+    for path in ("-", tmp_path / "dirty.log"):
+        stats: Counter[str] = Counter()
+        with peak_memory() as peak:
+            got = list(read_log(path, stats))
+        assert peak[0] < 2 << 20
+        assert stats["bad_lines"] == 1
+        same_frames(sent + sent, got)
+    writer.join(10.0)

@@ -21,6 +21,10 @@ or beyond `MAX_ABS_TIMESTAMP_S`, dropped), `bus_errors` (PEAK TRC bus-error and 
 which python-can drops) and `read_errors` (a binary reader that broke after some frames: the
 iteration ends there with a warning, so a truncated capture replays up to where it breaks). A
 file that cannot be opened or whose format is unknown raises `DataError` (one line).
+
+No text line is held whole past `MAX_LINE` characters (binary data may have no line end at all,
+`vlsd replay - < /dev/zero`): among the lines that tell the format such a line is refused at
+once (not a log), after them it is one of the `bad_lines`, read past in pieces that long.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from __future__ import annotations
 import datetime
 import gzip
 import importlib.util
+import io
 import logging
 import math
 import os
@@ -56,7 +61,9 @@ TEXT_SUFFIXES = (".log", ".txt")
 SUFFIXES = TEXT_SUFFIXES + PYTHON_CAN_SUFFIXES
 SNIFF_LINES = 200  # non-empty lines looked at to tell the text formats apart
 STDIN = "-"
-MAX_SNIFF_LINE = 4096  # characters of a stream's line looked at while sniffing
+# Characters of a text line read at most. A candump -L line of a 64-byte CAN FD frame is about
+# 170, an ASC or TRC line shorter still.
+MAX_LINE = 64 * 1024
 # Frames stamped further than this from 1970 (about the year 2286) are dropped: no logger writes
 # them, and the pipeline's arithmetic on such times would be meaningless.
 MAX_ABS_TIMESTAMP_S = 1e10
@@ -83,6 +90,8 @@ class _Stream:
     def __init__(self, name: str) -> None:
         self.name = name
         self.source: TextIO | None = sys.stdin if name == STDIN else None  # opened on first use
+        if isinstance(self.source, io.TextIOWrapper):  # binary garbage: bad lines, no traceback
+            self.source.reconfigure(errors="replace")
         self.head: list[str] = []
         self.sniffed = False
         self.fmt: str | None = None  # None: fits no format
@@ -99,20 +108,17 @@ class _Stream:
     def sniff(self) -> str:
         if not self.sniffed:
             self.sniffed = True
-            source = self._open()
-            lines: Iterable[str] = source
-            if self.name != STDIN:  # a device such as /dev/zero has no line end
-                lines = iter(lambda: source.readline(MAX_SNIFF_LINE), "")
+            lines = _lines(self._open(), self.name)
             self.fmt = _sniff_text(self.name, _peek(lines, self.head))
         if self.fmt is None:
             raise _unknown_text(self.name)
         return self.fmt
 
-    def lines(self) -> Iterator[str]:
+    def lines(self, counts: Counter[str]) -> Iterator[str]:
         head, self.head = self.head, []
         source = self._open()
         try:
-            yield from chain(head, source)
+            yield from chain(head, _lines(source, self.name, counts))
         finally:
             if source is not sys.stdin:
                 source.close()
@@ -147,9 +153,8 @@ def log_format(path: str | Path) -> str:
     if _is_stream(str(path)):
         fmt = _stream(str(path)).sniff()
         if fmt not in ("candump-l", "candump-default"):
-            where = "standard input" if str(path) == STDIN else f"log {path}"
             raise DataError(
-                f"{where}: expected candump text (candump -L), but got {fmt} "
+                f"{_where(str(path))}: expected candump text (candump -L), but got {fmt} "
                 "content; give a regular file's path instead"
             )
         return fmt
@@ -172,7 +177,7 @@ def log_format(path: str | Path) -> str:
             return binary
     try:
         with _open_text(p) as f:
-            text = _sniff_text(str(path), f)
+            text = _sniff_text(str(path), _lines(f, str(path)))
     except (OSError, EOFError) as exc:
         raise DataError(f"log {path}: cannot read ({_first_line(exc)})") from None
     if text is not None:
@@ -206,6 +211,24 @@ def _open_text(path: Path) -> TextIO:
         return open(path, encoding="utf-8", errors="replace")
     except OSError as exc:
         raise DataError(f"log {path}: cannot open ({exc.strerror or exc})") from None
+
+
+def _lines(source: TextIO, name: str, counts: Counter[str] | None = None) -> Iterator[str]:
+    """The lines of `source`, none read whole past MAX_LINE characters. A longer one is read
+    past in pieces that long and counted in `counts['bad_lines']`; without `counts` (the lines
+    that tell the format) it raises DataError: no log has such a line."""
+    while line := source.readline(MAX_LINE + 1):
+        if len(line) <= MAX_LINE or line.endswith("\n"):
+            yield line
+            continue
+        if counts is None:
+            raise DataError(
+                f"{_where(name)}: expected a CAN log (text lines), but got a line longer than "
+                f"{MAX_LINE} characters (binary data?)"
+            )
+        counts["bad_lines"] += 1
+        while line and not line.endswith("\n"):
+            line = source.readline(MAX_LINE + 1)
 
 
 def _peek(lines: Iterable[str], kept: list[str]) -> Iterator[str]:
@@ -243,11 +266,14 @@ def _sniff_text(name: str, lines: Iterable[str]) -> str | None:
     return None
 
 
+def _where(name: str) -> str:
+    return "standard input" if name == STDIN else f"log {name}"
+
+
 def _unknown_text(name: str) -> DataError:
-    where = "standard input" if name == STDIN else f"log {name}"
     return DataError(
-        f"{where}: expected a CAN log (candump lines such as '(t) can0 18FEF100#0011..', ASC, "
-        f"BLF, TRC, MF4, CSV), but its first lines match none"
+        f"{_where(name)}: expected a CAN log (candump lines such as '(t) can0 18FEF100#0011..', "
+        "ASC, BLF, TRC, MF4, CSV), but its first lines match none"
     )
 
 
@@ -265,7 +291,7 @@ def _frames(path: str, fmt: str, counts: Counter[str]) -> Iterator[can.Message]:
     if fmt in ("candump-l", "candump-default"):
         read = _read_candump_l if fmt == "candump-l" else _read_candump_default
         if _is_stream(path):
-            source: Iterable[can.Message] = read(_stream(path).lines(), counts)
+            source: Iterable[can.Message] = read(_stream(path).lines(counts), counts)
         else:
             source = _from_text_file(Path(path), read, counts)
     else:
@@ -293,7 +319,7 @@ def _frames(path: str, fmt: str, counts: Counter[str]) -> Iterator[can.Message]:
 
 def _from_text_file(path: Path, read: Any, counts: Counter[str]) -> Iterator[can.Message]:
     with _open_text(path) as f:
-        yield from read(f, counts)
+        yield from read(_lines(f, str(path), counts), counts)
 
 
 class _TrcRecords(logging.Filter):
