@@ -13,10 +13,11 @@ import hashlib
 import json
 import os
 import random
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,6 +32,8 @@ from vlsd.truck import REFERENCE_TRUCK
 CURB_KG = REFERENCE_TRUCK.curb_mass_kg
 VALIDATION_EVERY = 8  # 1 run in 8 -> 495 of 3,960, as in the paper
 CONDITIONS = ("flat", "random", "roads")
+# map_runs(fn, jobs): fn(job) for every job, in order (how a build's runs are simulated)
+RunMap = Callable[[Callable[..., Any], list[Any]], Iterable[Any]]
 
 
 def range_masses(range_t: float, count: int = 9) -> list[float]:
@@ -210,7 +213,11 @@ def build(
     workers: int | None = None,
     cache: bool = True,
     progress: bool | None = None,
+    map_runs: RunMap | None = None,
 ) -> Dataset:
+    """The dataset of `spec` (from the cache when built before). Its runs are simulated by
+    `map_runs` (e.g. as Ray tasks: `vlsd.fleet.engine.map_tasks`) when given, else by `workers`
+    processes; the result is the same whichever."""
     config = config or PipelineConfig()
     key = digest(spec, config)
     path = cache_dir() / f"R{spec.range_t:g}-{key}.npz"
@@ -228,7 +235,9 @@ def build(
     rejections: dict[str, int] = {}
     workers = workers or min(os.cpu_count() or 1, 8)
     with Progress(len(jobs), f"dataset R{spec.range_t:g}", enabled=progress) as bar:
-        if workers > 1:
+        if map_runs is not None:
+            _collect(map_runs(_one_run, jobs), runs, xs, ys, run_ids, val, rejections, bar)
+        elif workers > 1:
             ctx = get_context("fork" if os.name == "posix" else "spawn")
             with ctx.Pool(workers) as pool:
                 results = pool.imap(_one_run, jobs, chunksize=8)

@@ -4,16 +4,21 @@ train the LSTM on it (needs the `train` extra: torch)."""
 from __future__ import annotations
 
 import argparse
+import os
 import shlex
 import sys
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from vlsd.cli import add_truck_option, reference_truck_only
 from vlsd.errors import UsageError, check_writable
 
 if TYPE_CHECKING:
     from vlsd.train.loop import TrainConfig
+
+T = TypeVar("T")
 
 # Measured on the R4 grid (README, "Training"): dropout 0.5 as in the paper's Table 1 left the
 # validation RMSE at 387 kg after 60 epochs, dropout 0 at 283 kg; 400 epochs with the learning
@@ -48,7 +53,135 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--workers", type=int, default=None, help="simulation processes")
     p.add_argument("--no-progress", action="store_true")
+    add_sweep_options(p)
     p.set_defaults(func=_do_train)
+
+
+def add_sweep_options(p: argparse.ArgumentParser) -> None:
+    """The engine and the sweep: several networks (--seeds, --hidden, --lrs), one per task, the
+    one written to --output picked among them (vlsd.train.sweep)."""
+    g = p.add_argument_group("engine and sweep")
+    g.add_argument(
+        "--engine",
+        choices=("pool", "ray"),
+        default=None,
+        help="pool: simulate in --workers processes here; ray: simulate and train "
+        "as Ray tasks, local on --workers CPUs or on the cluster at --address "
+        "(default: ray for a sweep, pool otherwise)",
+    )
+    g.add_argument("--address", default=None, help="join the Ray cluster there (implies ray)")
+    g.add_argument(
+        "--seeds",
+        type=_ints,
+        default=None,
+        metavar="LIST",
+        help="a sweep: one network per training seed (e.g. 0,1,2), all on the dataset of --seed",
+    )
+    g.add_argument(
+        "--hidden",
+        type=_sizes,
+        default=None,
+        metavar="LIST",
+        help="a sweep: one network per set of LSTM layer sizes (e.g. 16x16,32x32)",
+    )
+    g.add_argument(
+        "--lrs",
+        type=_floats,
+        default=None,
+        metavar="LIST",
+        help="a sweep: one network per initial learning rate (default: --lr)",
+    )
+    g.add_argument(
+        "--pick",
+        choices=("heldout", "val"),
+        default="heldout",
+        help="the network written to --output: the lowest RMSE on the held-out "
+        "cycles, or on the validation runs (never the test cycle)",
+    )
+    g.add_argument(
+        "--heldout-cycles",
+        type=_count,
+        default=6,
+        metavar="N",
+        help="held-out cycles a sweep judges its networks on (0: --pick val)",
+    )
+    g.add_argument(
+        "--test-step-kg",
+        type=_kg,
+        default=200.0,
+        metavar="KG",
+        help="a sweep reports each network on the test cycle at the test masses of "
+        "its range this far apart (0: not at all)",
+    )
+    g.add_argument(
+        "--sweep-dir",
+        default=None,
+        metavar="DIR",
+        help="where a sweep writes every network and its summary.{json,md} "
+        "(default: --output without .npz, plus .sweep)",
+    )
+
+
+def _list(text: str, kind: Callable[[str], T], what: str) -> list[T]:
+    try:
+        values = [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        values = []
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected {what}, but got {text!r}")
+    return values
+
+
+def _ints(text: str) -> list[int]:
+    return _list(text, int, "comma-separated integers (e.g. 0,1,2)")
+
+
+def _floats(text: str) -> list[float]:
+    return _list(text, float, "comma-separated numbers (e.g. 0.0025,0.001)")
+
+
+def _count(text: str) -> int:
+    value = _ints(text)
+    if len(value) != 1 or value[0] < 0:
+        raise argparse.ArgumentTypeError(f"expected a count >= 0, but got {text!r}")
+    return value[0]
+
+
+def _kg(text: str) -> float:
+    value = _floats(text)
+    if len(value) != 1 or value[0] < 0:
+        raise argparse.ArgumentTypeError(f"expected a mass >= 0 kg, but got {text!r}")
+    return value[0]
+
+
+def _sizes(text: str) -> list[tuple[int, ...]]:
+    def layers(v: str) -> tuple[int, ...]:
+        sizes = tuple(int(n) for n in v.strip().split("x"))
+        if not all(n >= 1 for n in sizes):
+            raise ValueError(v)
+        return sizes
+
+    return _list(text, layers, "comma-separated layer sizes (e.g. 16x16,32x32)")
+
+
+def sweeping(args: argparse.Namespace) -> bool:
+    """Whether `vlsd train` trains a sweep of networks rather than one."""
+    return any(v is not None for v in (args.seeds, args.hidden, args.lrs))
+
+
+def run_map(args: argparse.Namespace) -> Callable[..., Any] | None:
+    """How `vlsd train` maps its jobs (simulated runs, a sweep's networks): None (`dataset.build`'s
+    process pool) or `map_tasks` on Ray, local on --workers CPUs or the cluster at --address.
+    Ray is started here once for the whole command (ray.init shuts it down at exit)."""
+    engine = args.engine or ("ray" if sweeping(args) or args.address else "pool")
+    if engine == "pool" and args.address is None:
+        return None
+    from vlsd.fleet.engine import map_tasks, start_ray
+
+    workers = args.workers or os.cpu_count() or 1
+    if workers > 1 or args.address is not None:
+        start_ray(workers, args.address)
+    return partial(map_tasks, workers=workers, address=args.address)
 
 
 def add_training_options(
@@ -124,7 +257,7 @@ def _do_train(args: argparse.Namespace) -> int:
         conditions=args.conditions,
     )
     progress = None if not args.no_progress else False
-    ds = build(spec, config, workers=args.workers, progress=progress)
+    ds = build(spec, config, workers=args.workers, progress=progress, map_runs=run_map(args))
     xt, yt, xv, yv = ds.split()
     if len(xt) == 0 or len(xv) == 0:
         raise UsageError(f"the grid gave {len(xt)} training and {len(xv)} validation windows")
@@ -154,6 +287,10 @@ def _do_train(args: argparse.Namespace) -> int:
         if Path(sys.argv[0]).name == "vlsd"
         else " ".join(shlex.quote(a) for a in sys.argv),
     }
+    if sweeping(args):
+        from vlsd.train.sweep import run_sweep
+
+        return run_sweep(args, ds, spec, config, metadata)
     tc = train_config(args)
     result = train(xt, yt, xv, yv, tc, metadata, progress=not args.no_progress)
     result.save(args.output)

@@ -7,6 +7,8 @@ starts a comment).
 address: Ray is not even imported) or on Ray, local (`ray.init(num_cpus=workers)`, quiet, no
 dashboard) or joining the cluster at `address`. Each log is one task; a task that dies is a
 failed row, never the end of the batch.
+`map_tasks` runs any function over a list the same way (serially, or one Ray task per item), its
+results in order: `vlsd train`'s simulated runs and a sweep's networks.
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from __future__ import annotations
 import glob
 import gzip
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -130,7 +133,7 @@ def import_ray() -> Any:
     try:
         import ray
     except ImportError:
-        raise UsageError(f"the fleet commands need Ray: {INSTALL_HINT}") from None
+        raise UsageError(f"expected Ray, which is not installed: {INSTALL_HINT}") from None
     return ray
 
 
@@ -149,6 +152,37 @@ def start_ray(workers: int, address: str | None) -> bool:
         where = f"the Ray cluster at {address}" if address else "a local Ray"
         raise DataError(f"cannot start {where}: {str(exc).splitlines()[0]}") from None
     return True
+
+
+def map_tasks(
+    fn: Callable[..., Any],
+    items: Sequence[Any],
+    workers: int = 1,
+    address: str | None = None,
+    shared: Any = None,
+    cpus_per_task: int = 1,
+) -> Iterator[Any]:
+    """`fn(item)` (or `fn(shared, item)` when `shared` is given) for every item, in their order:
+    in this process (`workers` 1 and no address: Ray is not imported), else one Ray task each
+    (`cpus_per_task` CPUs), `shared` put in Ray's object store once. A task that raises raises
+    here."""
+    call = fn if shared is None else partial(fn, shared)
+    if workers < 1:
+        raise UsageError(f"--workers: expected a number of workers >= 1, but got {workers}")
+    if workers == 1 and address is None:
+        yield from map(call, items)
+        return
+    ray = import_ray()
+    started = start_ray(workers, address)
+    try:
+        remote = ray.remote(num_cpus=cpus_per_task, max_retries=0)(fn)
+        head = () if shared is None else (ray.put(shared),)
+        refs = [remote.remote(*head, item) for item in items]
+        for ref in refs:
+            yield ray.get(ref)
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def _on_ray(
@@ -174,4 +208,4 @@ def _on_ray(
             ray.shutdown()
 
 
-__all__ = ["INSTALL_HINT", "Task", "import_ray", "inputs", "run_batch", "start_ray"]
+__all__ = ["INSTALL_HINT", "Task", "import_ray", "inputs", "map_tasks", "run_batch", "start_ray"]
