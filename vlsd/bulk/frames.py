@@ -1,0 +1,313 @@
+"""A whole log as arrays: timestamps, identifiers, payloads, and their signals decoded at once.
+
+`read_frames` gives the frames of a log in file order as `Frames` (one row per message, what
+`vlsd.logs.read_log` yields, with the same counts in `stats`). candump `-L` text is parsed with
+array operations: the file is read into one byte array, its lines found by their newlines, and
+each field (time, identifier, payload) gathered by position and converted by lookup tables. A
+line this parse does not take for certain (leading blanks, CAN FD, remote or error frames,
+anything unusual) goes through `vlsd.logs`' own line parser, so both read every line alike.
+Other formats are read by `read_log` and put into arrays frame by frame (no faster than it).
+
+`decode` turns the payloads of many frames of one group into one array per signal with
+integer bit operations on the payload as a 64-bit little-endian word: the same fields, scales
+and "not available" limits as `vlsd.j1939.codec.Codec.decode_payload` (NaN where it gives None).
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from vlsd.j1939.codec import Group
+from vlsd.logs import CAN_ERR_FLAG, MAX_ABS_TIMESTAMP_S, _read_candump_l, log_format, read_log
+
+DATA_WIDTH = 8  # payload bytes kept in `Frames.data` (longer CAN FD payloads: `Frames.long`)
+KIND_J1939 = 0  # an extended data frame: what the pipeline takes
+KIND_ERROR = 1  # an error frame
+KIND_OTHER = 2  # an 11-bit or remote frame (not J1939)
+MAX_EXACT = 1 << 53  # integers up to this are exact in a float64
+
+# hex digit -> value, 255 for any other byte
+_HEX = np.full(256, 255, dtype=np.uint8)
+for _c in b"0123456789":
+    _HEX[_c] = _c - ord("0")
+for _c in b"abcdef":
+    _HEX[_c] = _HEX[_c - 32] = _c - ord("a") + 10
+_SPACE = np.zeros(256, dtype=bool)
+_SPACE[list(b" \t\r\v\f")] = True
+# bytes str.split() may take for blanks besides the space (control characters, and any
+# non-ASCII byte: U+00A0 and others decode from them): a line with one goes to the line parser
+_ODD = np.zeros(256, dtype=bool)
+_ODD[:32] = True
+_ODD[0x80:] = True
+
+
+@dataclass
+class Frames:
+    """Messages of a log, one row each, in file order."""
+
+    t: np.ndarray  # float64 timestamps, s
+    can_id: np.ndarray  # int64 identifiers (flags removed)
+    data: np.ndarray  # uint8 (n, DATA_WIDTH) payloads, 0xFF past each frame's length
+    length: np.ndarray  # int64 payload lengths (remote frames: 0)
+    kind: np.ndarray  # uint8: KIND_J1939, KIND_ERROR or KIND_OTHER
+    long: dict[int, bytes] = field(default_factory=dict)  # row -> payload longer than 8 bytes
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def payload(self, row: int) -> bytes:
+        """One frame's payload as the reader gave it."""
+        long = self.long.get(row)
+        if long is not None:
+            return long
+        return self.data[row, : self.length[row]].tobytes()
+
+
+def _from_rows(rows: list[tuple[float, int, bytes, int]]) -> Frames:
+    """Frames from (t, can_id, payload, kind) tuples."""
+    n = len(rows)
+    data = np.full((n, DATA_WIDTH), 0xFF, dtype=np.uint8)
+    length = np.zeros(n, dtype=np.int64)
+    long: dict[int, bytes] = {}
+    for k, (_, _, payload, _) in enumerate(rows):
+        size = len(payload)
+        length[k] = size
+        data[k, : min(size, DATA_WIDTH)] = np.frombuffer(payload[:DATA_WIDTH], dtype=np.uint8)
+        if size > DATA_WIDTH:
+            long[k] = payload
+    return Frames(
+        np.array([r[0] for r in rows], dtype=np.float64),
+        np.array([r[1] for r in rows], dtype=np.int64),
+        data,
+        length,
+        np.array([r[3] for r in rows], dtype=np.uint8),
+        long,
+    )
+
+
+def _row(msg: can.Message) -> tuple[float, int, bytes, int]:
+    if msg.is_error_frame:
+        kind = KIND_ERROR
+    elif not msg.is_extended_id or msg.is_remote_frame:
+        kind = KIND_OTHER
+    else:
+        kind = KIND_J1939
+    return msg.timestamp, msg.arbitration_id, bytes(msg.data), kind
+
+
+def _concat(parts: list[Frames]) -> Frames:
+    if len(parts) == 1:
+        return parts[0]
+    long: dict[int, bytes] = {}
+    base = 0
+    for p in parts:
+        long.update({base + k: v for k, v in p.long.items()})
+        base += len(p)
+    return Frames(
+        np.concatenate([p.t for p in parts]),
+        np.concatenate([p.can_id for p in parts]),
+        np.concatenate([p.data for p in parts]),
+        np.concatenate([p.length for p in parts]),
+        np.concatenate([p.kind for p in parts]),
+        long,
+    )
+
+
+def _template(line: bytes) -> tuple[int, int, int, int, int, int] | None:
+    """Where the fields of this candump -L line sit: (dot, close, id space, hash, data end,
+    content end), or None for a line the arrays do not take (the line parser reads it)."""
+    text = line.rstrip(b" \t\r\v\f")
+    close = text.find(b")")
+    hash_ = text.find(b"#")
+    dot = text.find(b".")
+    if not text.startswith(b"(") or not 1 < dot < close < hash_:
+        return None
+    id_space = text.rfind(b" ", 0, hash_)
+    data_end = text.find(b" ", hash_)
+    data_end = len(text) if data_end < 0 else data_end
+    id_len, data_len = hash_ - id_space - 1, data_end - hash_ - 1
+    if text[close + 1 : close + 2] != b" " or id_space <= close + 1 or not 1 <= id_len <= 8:
+        return None
+    if data_len % 2 or data_len > 2 * DATA_WIDTH or dot - 1 > 16 or close - dot - 1 > 15:
+        return None
+    return dot, close, id_space, hash_, data_end, len(text)
+
+
+Parsed = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _by_template(rows: np.ndarray, tpl: tuple[int, int, int, int, int, int]) -> Parsed:
+    """Lines of one length read by one layout (`rows`: (n, line length) bytes): (ok, t,
+    can_id, data, length); `ok` is False where a line does not fit the layout."""
+    dot, close, id_space, hash_, data_end, end = tpl
+    n = len(rows)
+    ok = (rows[:, 0] == ord("(")) & (rows[:, dot] == ord(".")) & (rows[:, close] == ord(")"))
+    ok &= (rows[:, close + 1] == ord(" ")) & (rows[:, id_space] == ord(" "))
+    ok &= rows[:, hash_] == ord("#")
+    if data_end < end:
+        ok &= rows[:, data_end] == ord(" ")
+    elif end < rows.shape[1]:
+        ok &= _SPACE[rows[:, end]]
+    channel = rows[:, close + 2 : id_space]
+    ok &= ~(_ODD[channel] | (channel == ord(" "))).any(axis=1)  # one word, nothing odd
+    # time = (whole * 10^d + frac) / 10^d: exact integers below 2^53, so the one rounding of
+    # the division gives what float() gives for the decimal text
+    numerator = np.zeros(n, dtype=np.int64)
+    for k in (*range(1, dot), *range(dot + 1, close)):
+        digit = rows[:, k] - np.uint8(ord("0"))
+        ok &= digit < 10
+        numerator = numerator * 10 + digit
+    ok &= numerator < MAX_EXACT
+    t = numerator.astype(np.float64) / 10.0 ** (close - dot - 1)
+    can_id = np.zeros(n, dtype=np.int64)
+    for k in range(id_space + 1, hash_):
+        nibble = _HEX[rows[:, k]]
+        ok &= nibble != 255
+        can_id = (can_id << 4) | nibble
+    ok &= (can_id & CAN_ERR_FLAG) == 0  # error frames: the line parser
+    nbytes = (data_end - hash_ - 1) // 2
+    hexes = _HEX[rows[:, hash_ + 1 : data_end]]
+    ok &= ~(hexes == 255).any(axis=1)
+    data = np.full((n, DATA_WIDTH), 0xFF, dtype=np.uint8)
+    data[:, :nbytes] = (hexes[:, 0::2] << 4) | hexes[:, 1::2]
+    return ok, t, can_id, data, np.full(n, nbytes, dtype=np.int64)
+
+
+MAX_LAYOUTS = 16  # line layouts tried per line length before the line parser takes the rest
+
+
+def _parse_candump_l(buf: np.ndarray, counts: Counter[str]) -> Frames:
+    """candump -L lines in `buf`: lines of the usual layouts by arrays (grouped by length and
+    layout), the others by the line parser of `vlsd.logs`, each frame in its line's place."""
+    n_buf = len(buf)
+    if n_buf == 0:
+        return _from_rows([])
+    newline = np.flatnonzero(buf == 10)
+    starts = np.concatenate(([0], newline + 1))
+    ends = np.append(newline, n_buf)
+    if starts[-1] == n_buf:  # nothing after the last newline
+        starts, ends = starts[:-1], ends[:-1]
+    lengths = ends - starts
+    raw = buf.tobytes()
+    longest = max(int(lengths.max()), 1)
+    padded = np.concatenate([buf, np.zeros(longest, dtype=np.uint8)])
+    window = np.lib.stride_tricks.sliding_window_view(padded, longest)
+    parts: list[Frames] = []
+    lines_of: list[np.ndarray] = []
+    left: list[np.ndarray] = []
+    order = np.argsort(lengths, kind="stable")
+    for group in np.split(order, np.flatnonzero(np.diff(lengths[order])) + 1):
+        size = int(lengths[group[0]])
+        if len(group) == len(starts) and n_buf == len(starts) * (size + 1):
+            rows = buf.reshape(len(starts), size + 1)[:, :size]  # every line alike: no copy
+        else:
+            rows = window[starts[group], :size]
+        for _ in range(MAX_LAYOUTS):
+            tpl = _template(raw[starts[group[0]] : ends[group[0]]])
+            if tpl is None:
+                break
+            ok, t, can_id, data, length = _by_template(rows, tpl)
+            if not ok.any():
+                break
+            kind = KIND_J1939 if tpl[3] - tpl[2] - 1 > 3 else KIND_OTHER
+            n_ok = int(ok.sum())
+            parts.append(
+                Frames(t[ok], can_id[ok], data[ok], length[ok], np.full(n_ok, kind, np.uint8))
+            )
+            lines_of.append(group[ok])
+            group, rows = group[~ok], rows[~ok]
+            if not len(group):
+                break
+        left.append(group)
+    rows_slow: list[tuple[float, int, bytes, int]] = []
+    line_slow: list[int] = []
+    for k in np.sort(np.concatenate(left)).tolist():
+        line = raw[starts[k] : ends[k]].decode("utf-8", errors="replace")
+        for msg in _read_candump_l([line], counts):
+            rows_slow.append(_row(msg))
+            line_slow.append(k)
+    if rows_slow:
+        parts.append(_from_rows(rows_slow))
+        lines_of.append(np.array(line_slow, dtype=np.int64))
+    if not parts:
+        return _from_rows([])
+    if len(parts) == 1 and len(lines_of[0]) == len(starts):  # all in one layout, in order
+        return parts[0]
+    return _take(_concat(parts), np.argsort(np.concatenate(lines_of), kind="stable"))
+
+
+def _take(frames: Frames, rows: np.ndarray) -> Frames:
+    """The frames at `rows`, in that order."""
+    where: dict[int, int] = {}
+    if frames.long:
+        where = {old: new for new, old in enumerate(rows.tolist()) if old in frames.long}
+    return Frames(
+        frames.t[rows],
+        frames.can_id[rows],
+        frames.data[rows],
+        frames.length[rows],
+        frames.kind[rows],
+        {new: frames.long[old] for old, new in where.items()},
+    )
+
+
+def _read_bytes(path: Path) -> bytes:
+    with open(path, "rb") as f:
+        head = f.read(2)
+    opener = gzip.open if head == b"\x1f\x8b" else open
+    with opener(path, "rb") as f:
+        return f.read()
+
+
+def read_frames(path: str | Path, stats: Counter[str] | None = None) -> tuple[Frames, str]:
+    """The messages of a log as arrays, and its format (`vlsd.logs.log_format`). `stats` gets
+    what `read_log` counts: `frames`, `bad_lines`, `bad_timestamps`, ..."""
+    counts: Counter[str] = stats if stats is not None else Counter()
+    fmt = log_format(path)
+    p = Path(path)
+    if fmt != "candump-l" or not p.is_file():
+        frames = _from_rows([_row(m) for m in read_log(path, counts)])
+        return frames, fmt
+    try:
+        raw = _read_bytes(p)
+    except (OSError, EOFError) as exc:
+        from vlsd.errors import DataError
+
+        raise DataError(f"log {path}: cannot read ({str(exc).splitlines()[0]})") from None
+    frames = _parse_candump_l(np.frombuffer(raw, dtype=np.uint8), counts)
+    good = np.isfinite(frames.t) & (np.abs(frames.t) <= MAX_ABS_TIMESTAMP_S)
+    if not good.all():
+        counts["bad_timestamps"] += int((~good).sum())
+        frames = _take(frames, np.flatnonzero(good))
+    counts["frames"] += len(frames)
+    return frames, fmt
+
+
+def decode(group: Group, data: np.ndarray) -> dict[str, np.ndarray]:
+    """The group's fields of each payload row (uint8 (n, 8), 0xFF past the frame's end), in its
+    features' units; NaN where the raw value is "not available" or an error."""
+    words = np.ascontiguousarray(data[:, :DATA_WIDTH]).view("<u8")[:, 0]
+    out: dict[str, np.ndarray] = {}
+    for f in group.fields:
+        raw = (words >> np.uint64(f.start)) & np.uint64(f.mask)
+        value = raw.astype(np.float64) * f.scale + f.offset
+        out[f.feature] = np.where(raw <= f.max_valid, value, math.nan)
+    return out
+
+
+__all__ = [
+    "DATA_WIDTH",
+    "KIND_ERROR",
+    "KIND_J1939",
+    "KIND_OTHER",
+    "Frames",
+    "decode",
+    "read_frames",
+]

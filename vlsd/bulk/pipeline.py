@@ -1,0 +1,458 @@
+"""The streaming pipeline's semantics over a whole log at once: the same windows, counts and
+reasons as `vlsd.pipeline.Pipeline` fed the same frames one by one.
+
+What the pipeline does per frame splits into what arrays can do and what they cannot:
+
+- Time: the backward jumps (which forget everything held), the gaps, and the 10 Hz ticks with
+  the frame that makes each due, from the timestamps with running maxima and `searchsorted`.
+- Signals: each tracked signal's state (value, when it was last valid or "not available", the
+  source it is locked to) after each frame offered to it, as a `History`. The state of one
+  signal depends only on the frames offered to it, so each is worked out on its own: by arrays
+  where one sender alone gives valid values (the lock can never move), else by the pipeline's own
+  `Signal.offer` in a loop over that signal's frames only. The wheel speed always takes the loop
+  (`Signals.offer`: its jump check and the acceleration derived from it), at its 10-20 Hz.
+- Everything else stays the pipeline's own code, run only at the frames where something
+  happens ("events"): at each tick the histories are loaded into the pipeline's `Signal`s and its
+  own `_sample` runs the gate and fills the windows; BAM frames go through its `_apply` (EC1's
+  reference torque); `latest` and `new_load` serve the session's loading-stop watch.
+
+`BulkPipeline` stands in for the pipeline inside a `vlsd.session.Session` (see
+`vlsd.bulk.replay`), so the model, the aggregator and the loading stops are the session's own.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vlsd.bulk.frames import KIND_J1939, Frames, decode
+from vlsd.j1939.codec import Codec
+from vlsd.j1939.ids import PGN_TP_CM, PGN_TP_DT
+from vlsd.pipeline.config import PipelineConfig
+from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, MAX_TIMESTAMP_S, Pipeline, PipelineStats
+from vlsd.pipeline.signals import NO_SOURCE, Signal
+from vlsd.pipeline.windows import Window
+
+CHUNK = 1 << 16  # frames looked at per step while searching for backward jumps
+NEG_INF = -math.inf
+
+
+@dataclass
+class History:
+    """One signal's state after each frame offered to it: `idx` the frame (position among the
+    frames fed), `seg` the number of backward jumps before it; a state of an earlier segment
+    reads as forgotten (`Signal.forget`) where `forgets`."""
+
+    signal: Signal
+    forgets: bool = True
+    idx: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
+    seg: list[int] = field(default_factory=list)
+    value: list[float] = field(default_factory=list)
+    t_valid: list[float] = field(default_factory=list)
+    t_missing: list[float] = field(default_factory=list)
+    sa: list[int] = field(default_factory=list)
+    first_valid: int | None = None  # the frame of the first valid value (valid_from not empty)
+
+    def record(self) -> None:
+        s = self.signal
+        self.value.append(s.value)
+        self.t_valid.append(s.t_valid)
+        self.t_missing.append(s.t_missing)
+        self.sa.append(s.sa)
+
+    def load(self, pos: int, seg: int) -> None:
+        """Set the signal to its state after its first `pos` offers, in segment `seg`."""
+        s = self.signal
+        p = pos - 1
+        if p < 0:
+            s.value, s.t_valid, s.t_missing, s.sa = 0.0, NEG_INF, NEG_INF, NO_SOURCE
+        elif self.forgets and self.seg[p] != seg:
+            s.value, s.t_valid, s.t_missing, s.sa = self.value[p], NEG_INF, NEG_INF, NO_SOURCE
+        else:
+            s.value = self.value[p]
+            s.t_valid = self.t_valid[p]
+            s.t_missing = self.t_missing[p]
+            s.sa = self.sa[p]
+
+
+@dataclass
+class _Offers:
+    """The frames offered to one signal: position, time, sender, value (NaN: none)."""
+
+    idx: np.ndarray
+    t: np.ndarray
+    sa: np.ndarray
+    v: np.ndarray
+    seg: np.ndarray
+
+
+def _vectorised(h: History, o: _Offers) -> None:
+    """The history where one sender alone gives valid values: the signal locks to it on its
+    first valid value after each jump and never moves; "not available" counts from it, or from
+    anyone while nothing is locked."""
+    n = len(o.idx)
+    valid = ~np.isnan(o.v)
+    pos = np.arange(n)
+    senders = np.unique(o.sa[valid])
+    only = int(senders[0]) if len(senders) else NO_SOURCE
+    seg_start = np.searchsorted(o.seg, o.seg, side="left")
+    last_valid = np.maximum.accumulate(np.where(valid, pos, -1))
+    in_seg = last_valid >= seg_start
+    before = np.concatenate(([-1], last_valid[:-1]))  # the last valid one before each offer
+    locked_before = before >= seg_start
+    counts = ~valid & ((o.sa == only) | ~locked_before)
+    last_missing = np.maximum.accumulate(np.where(counts, pos, -1))
+    lv = np.maximum(last_valid, 0)
+    lm = np.maximum(last_missing, 0)
+    h.idx = o.idx
+    h.seg = o.seg.tolist()
+    h.value = np.where(last_valid >= 0, o.v[lv], 0.0).tolist()
+    h.t_valid = np.where(in_seg, o.t[lv], NEG_INF).tolist()
+    h.t_missing = np.where(last_missing >= seg_start, o.t[lm], NEG_INF).tolist()
+    h.sa = np.where(in_seg, only, NO_SOURCE).tolist()
+    s = h.signal
+    s.valid_from.update(senders.tolist())
+    s.missing_from.update(np.unique(o.sa[~valid]).tolist())
+    if valid.any():
+        s.peak = max(s.peak, float(o.v[valid].max()))
+        h.first_valid = int(o.idx[valid][0])
+
+
+def _ticks(t0: float, t_max: float, dt: float) -> np.ndarray:
+    """The grid's ticks after a restart at t0, up to t_max: k * dt for k > floor(t0 / dt)."""
+    first = math.floor(t0 / dt) + 1
+    last = math.floor(t_max / dt)
+    while (last + 1) * dt <= t_max:
+        last += 1
+    while last >= first and last * dt > t_max:
+        last -= 1
+    return np.arange(first, last + 1, dtype=np.int64) * dt
+
+
+def _observations(t: np.ndarray, dt: float) -> list[int]:
+    """The frames at which the session looks for a loading stop (`Session._observe`): the first,
+    then each one outside [last, last + dt) of the last one looked at."""
+    n = len(t)
+    if n == 0:
+        return []
+    cummax = np.maximum.accumulate(t)
+    behind = (np.flatnonzero(t[1:] < cummax[:-1]) + 1).tolist()  # earlier than one before
+    times = t.tolist()
+    out = [0]
+    i, b = 0, 0
+    while True:
+        last = times[i]
+        j = int(np.searchsorted(cummax, last + dt, side="left"))
+        while b < len(behind) and behind[b] <= i:
+            b += 1
+        while b < len(behind) and behind[b] < j:
+            if times[behind[b]] < last:
+                j = behind[b]
+                break
+            b += 1
+        if j >= n:
+            return out
+        out.append(j)
+        i = j
+
+
+class _Msg:
+    """What `Session.feed` reads of a message, for the frames the bulk run feeds it."""
+
+    __slots__ = ("timestamp", "arbitration_id", "data")
+    is_error_frame = False
+    is_extended_id = True
+    is_remote_frame = False
+
+    def __init__(self, timestamp: float, arbitration_id: int, data: bytes) -> None:
+        self.timestamp = timestamp
+        self.arbitration_id = arbitration_id
+        self.data = data
+
+
+class BulkPipeline:
+    """A `Pipeline` run over a whole log's arrays (`load`), then fed by its session the frames
+    where something happens (`events`), in order."""
+
+    def __init__(self, config: PipelineConfig | None = None, codec: Codec | None = None) -> None:
+        self.pipeline = Pipeline(config, codec)
+        self.config = self.pipeline.config
+        self.histories: list[History] = []
+        self._cursor = 0  # the event being fed
+        self._events: list[int] = []
+        self._frames: Frames | None = None
+
+    # -- preparing the whole log
+    def load(self, frames: Frames) -> Iterator[_Msg]:
+        """Work out the log; then the messages to feed the session, one per event, in order
+        (each must be fed before the next is asked for)."""
+        p = self.pipeline
+        counters = p._counters
+        j1939 = np.flatnonzero(frames.kind == KIND_J1939)
+        t_all = frames.t[j1939]
+        usable = (t_all >= 0.0) & (t_all <= MAX_TIMESTAMP_S)
+        self._rows = rows = j1939[usable]
+        _add(counters, "bad_timestamp", int(len(j1939) - len(rows)))
+        t = frames.t[rows]
+        n = len(rows)
+        _add(counters, "frames", n)
+        self._frames = frames
+        self._t = t
+        jumps, gaps, cummax, last = self._time(t)
+        self._jumps = jumps
+        _add(counters, "time_jump", len(jumps))
+        _add(counters, "gap", len(gaps))
+        tick_at, tick_t = self._grid(t, cummax, [0, *jumps, *gaps])
+        can_id = frames.can_id[rows]
+        tp = self._signals(t, can_id, frames.data[rows], frames.length[rows], jumps)
+        observe = _observations(t, 1.0 / self.config.sample_rate_hz)
+        boundaries = set(jumps) | set(gaps)
+        self._boundaries = boundaries
+        ticks: dict[int, list[float]] = {}
+        for i, tick in zip(tick_at.tolist(), tick_t.tolist(), strict=True):
+            ticks.setdefault(i, []).append(tick)
+        self._tick_list = ticks
+        self._tp = set(tp)
+        events = sorted(boundaries | set(ticks) | self._tp | set(observe))
+        self._events = events
+        ev = np.array(events, dtype=np.int64)
+        self._seg = np.searchsorted(np.array(jumps, dtype=np.int64), ev, side="right").tolist()
+        self._before = [np.searchsorted(h.idx, ev, side="left").tolist() for h in self.histories]
+        self._after = [np.searchsorted(h.idx, ev, side="right").tolist() for h in self.histories]
+        by_signal = {id(h.signal): k for k, h in enumerate(self.histories)}
+        sig = p._signals.by_name
+        self._engine = by_signal.get(id(sig["engine_speed_rpm"]))
+        # valid_from as it stood at each tick: empty until the signal's first valid value
+        self._valid_from = sorted(
+            ((h.first_valid, k) for k, h in enumerate(self.histories) if h.first_valid is not None),
+            reverse=True,
+        )
+        self._final_from = [set(h.signal.valid_from) for h in self.histories]
+        for h in self.histories:
+            h.signal.valid_from.clear()
+        for k, i in enumerate(events):
+            self._cursor = k
+            yield _Msg(
+                float(t[i]), int(can_id[i]), frames.payload(int(rows[i])) if i in self._tp else b""
+            )
+        for h, final in zip(self.histories, self._final_from, strict=True):
+            h.load(len(h.idx), len(jumps))
+            h.signal.valid_from.update(final)
+        p._last_t_s = last
+
+    def _time(self, t: np.ndarray) -> tuple[list[int], list[int], np.ndarray, float | None]:
+        """Backward jumps and gaps (frame positions), the running maximum of time since the
+        last jump, and the latest time at the end (the pipeline's `_last_t_s`)."""
+        n = len(t)
+        jumps: list[int] = []
+        gaps: list[int] = []
+        cummax = np.empty(n)
+        last: float | None = None
+        gap_s = self.config.gap_s
+        pos = 0
+        while pos < n:
+            end = min(n, pos + CHUNK)
+            part = t[pos:end]
+            m = np.maximum.accumulate(part)
+            if last is not None:
+                m = np.maximum(m, last)
+            prev = np.concatenate(([math.nan if last is None else last], m[:-1]))
+            with np.errstate(invalid="ignore"):
+                jump = np.flatnonzero(part < prev - BACKWARD_TOLERANCE_S)
+                gap = part - prev > gap_s
+            if len(jump):
+                j = int(jump[0])
+                gaps.extend((np.flatnonzero(gap[:j]) + pos).tolist())
+                cummax[pos : pos + j] = m[:j]
+                jumps.append(pos + j)
+                cummax[pos + j] = last = float(t[pos + j])
+                pos += j + 1
+            else:
+                gaps.extend((np.flatnonzero(gap) + pos).tolist())
+                cummax[pos:end] = m
+                last = float(m[-1])
+                pos = end
+        return jumps, gaps, cummax, last
+
+    def _grid(
+        self, t: np.ndarray, cummax: np.ndarray, starts: list[int]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Every tick and the frame that makes it due (the grid restarts at each start)."""
+        dt = 1.0 / self.config.sample_rate_hz
+        starts = sorted(set(starts)) if len(t) else []
+        ends = [*starts[1:], len(t)]
+        at: list[np.ndarray] = []
+        times: list[np.ndarray] = []
+        for b, e in zip(starts, ends, strict=True):
+            if e - b < 2:
+                continue
+            ticks = _ticks(float(t[b]), float(cummax[e - 1]), dt)
+            at.append(b + 1 + np.searchsorted(cummax[b + 1 : e], ticks, side="left"))
+            times.append(ticks)
+        if not at:
+            return np.empty(0, np.int64), np.empty(0)
+        return np.concatenate(at), np.concatenate(times)
+
+    def _signals(
+        self,
+        t: np.ndarray,
+        can_id: np.ndarray,
+        data: np.ndarray,
+        length: np.ndarray,
+        jumps: list[int],
+    ) -> list[int]:
+        """Decode every tracked group and build each signal's history; the BAM frames."""
+        p = self.pipeline
+        counters = p._counters
+        signals = p._signals
+        pgn = (can_id >> 8) & 0x3FFFF
+        pdu1 = ((pgn >> 8) & 0xFF) < 240
+        pgn = np.where(pdu1, pgn & 0x3FF00, pgn)
+        tp = pdu1 & ((pgn == PGN_TP_CM) | (pgn == PGN_TP_DT))
+        sa_all = can_id & 0xFF
+        jumps_arr = np.array(jumps, dtype=np.int64)
+        routed = 0
+        offered: dict[str, _Offers] = {}
+        refused_frames: list[np.ndarray] = []
+        for route_pgn, (g, sa_only, fields) in p._routes.items():
+            rows = np.flatnonzero((pgn == route_pgn) & ~tp)
+            routed += len(rows)
+            if sa_only is not None:
+                keep = sa_all[rows] == sa_only
+                _add(counters, "other_source", int(len(rows) - keep.sum()))
+                rows = rows[keep]
+            _add(counters, "short_frame", int((length[rows] < g.length).sum()))
+            values = decode(g, data[rows])
+            sa = sa_all[rows]
+            seg = np.searchsorted(jumps_arr, rows, side="right")
+            refused = np.zeros(len(rows), dtype=bool)
+            for feature, name in fields:
+                fixed = signals.by_name[name].fixed
+                mine = np.ones(len(rows), dtype=bool) if fixed is None else sa == fixed
+                refused |= ~mine
+                offered[name] = _Offers(
+                    rows[mine], t[rows[mine]], sa[mine], values[feature][mine], seg[mine]
+                )
+            refused_frames.append(rows[refused])
+        _add(counters, "other_pgn", int(len(t) - routed - tp.sum()))
+        seq_refused: list[int] = []
+        for name, o in offered.items():
+            if name == "speed_mps":
+                self._speed_loop(o, seq_refused)
+            elif len(np.unique(o.sa[~np.isnan(o.v)])) <= 1:
+                h = History(signals.by_name[name])
+                _vectorised(h, o)
+                self.histories.append(h)
+            else:
+                self._loop(name, o, seq_refused)
+        refused_any = np.union1d(
+            np.concatenate([np.empty(0, np.int64), *refused_frames]), seq_refused
+        )
+        _add(counters, "other_sender", len(refused_any))
+        return np.flatnonzero(tp).tolist()
+
+    def _loop(self, name: str, o: _Offers, refused: list[int]) -> None:
+        """A signal with several senders of valid values: the pipeline's own arbitration, frame
+        by frame."""
+        signals = self.pipeline._signals
+        s = signals.by_name[name]
+        limit = signals.stale_s[name]
+        h = History(s, idx=o.idx, seg=o.seg.tolist())
+        seg = 0
+        for i, t, sa, v, k in zip(
+            o.idx.tolist(), o.t.tolist(), o.sa.tolist(), o.v.tolist(), h.seg, strict=True
+        ):
+            if k != seg:
+                s.forget()
+                seg = k
+            if s.offer(t, sa, None if v != v else v, limit) < 0:
+                refused.append(i)
+            if h.first_valid is None and s.valid_from:
+                h.first_valid = i
+            h.record()
+        self.histories.append(h)
+
+    def _speed_loop(self, o: _Offers, refused: list[int]) -> None:
+        """The wheel speed through `Signals.offer` (its jump check, the derived acceleration, the
+        slope a measured acceleration is checked against), recording all it changes."""
+        signals = self.pipeline._signals
+        by_name = signals.by_name
+        seg_list = o.seg.tolist()
+        touched = [History(by_name["speed_mps"], idx=o.idx, seg=seg_list)]
+        if signals.derived is not None:
+            touched.append(History(by_name["accel_mps2"], idx=o.idx, seg=seg_list))
+        if signals.wheel_slope is not None:
+            touched.append(History(signals.wheel_slope, False, o.idx, seg_list))
+        speed = touched[0]
+        seg = 0
+        offer = signals.offer
+        for i, t, sa, v, k in zip(
+            o.idx.tolist(), o.t.tolist(), o.sa.tolist(), o.v.tolist(), seg_list, strict=True
+        ):
+            if k != seg:
+                signals.forget()
+                seg = k
+            if offer(t, sa, "speed_mps", None if v != v else v) < 0:
+                refused.append(i)
+            if speed.first_valid is None and speed.signal.valid_from:
+                speed.first_valid = i
+            for h in touched:
+                h.record()
+        self.histories.extend(touched)
+
+    # -- what the session calls
+    def _load_all(self, k: int, positions: list[list[int]]) -> None:
+        seg = self._seg[k]
+        for h, pos in zip(self.histories, positions, strict=True):
+            h.load(pos[k], seg)
+
+    def feed(self, t_s: float, can_id: int, data: bytes) -> list[Window]:
+        """The current event's frame: ends, ticks (the gate and windows) and BAM."""
+        k = self._cursor
+        i = self._events[k]
+        p = self.pipeline
+        if i in self._boundaries:
+            p._buffer.end()
+        pending = self._valid_from
+        while pending and pending[-1][0] < i:
+            _, h = pending.pop()
+            self.histories[h].signal.valid_from.update(self._final_from[h])
+        out: list[Window] = []
+        ticks = self._tick_list.get(i)
+        if ticks is not None:
+            self._load_all(k, self._before)
+            for tick in ticks:
+                window = p._sample(tick)
+                if window is not None:
+                    out.append(window)
+        if i in self._tp:
+            if self._engine is not None:
+                self.histories[self._engine].load(self._before[self._engine][k], self._seg[k])
+            p._apply(t_s, can_id, data)
+        return out
+
+    def latest(self, name: str, t_s: float) -> float | None:
+        """A signal's held value after the current event's frame, if fresh at t_s."""
+        k = self._cursor
+        sig = self.pipeline._signals.by_name[name]
+        for n, h in enumerate(self.histories):
+            if h.signal is sig:
+                h.load(self._after[n][k], self._seg[k])
+        return self.pipeline.latest(name, t_s)
+
+    def new_load(self) -> None:
+        self.pipeline.new_load()
+
+    def stats(self) -> PipelineStats:
+        return self.pipeline.stats()
+
+
+def _add(counters: dict[str, int], key: str, n: int) -> None:
+    if n:
+        counters[key] = counters.get(key, 0) + n
+
+
+__all__ = ["BulkPipeline", "History"]
