@@ -95,6 +95,8 @@ def test_trips_of_a_simulated_day(serial_table: Path) -> None:
         assert abs(r["error_pct"]) < 3.0, r
         assert 1.0 < r["distance_km"] < 5.0
         assert r["windows_used"] > 0 and r["start_time"] < r["end_time"]
+        # each trip's estimate from its own windows: a power cycle starts the next one too
+        assert f"from {r['windows_used']} windows" in r["reason"], r
     # Truck 0 carries more than its maximum laden mass on its first trip, and only then.
     assert [r["overloaded"] for r in rows] == [True, False, False]
     assert rows[0]["mass_kg"] > MAX_LADEN_KG > rows[1]["mass_kg"]

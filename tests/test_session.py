@@ -156,3 +156,38 @@ def test_a_held_mass_outside_what_may_be_published_is_not_published() -> None:
     assert stats.published.mass_kg is None
     assert stats.mass_refused["held_out_of_bounds"] == 1
     assert stats.mass_bounds_kg == pytest.approx((6120.0, 11880.0))  # 6,800-10,800 kg +- 10 %
+
+
+@pytest.mark.parametrize("shift_s", [120.0, -1000.0], ids=["quiet-bus", "time-ran-back"])
+def test_a_power_cycle_starts_the_next_estimate_as_a_restarted_daemon(
+    model_path: Path, drive: list[can.Message], shift_s: float
+) -> None:
+    """The drive, then the bus quiet for 2 min (or the logger restarted, its time run back) and
+    the drive again: after the power cycle the session publishes what a new session given the
+    converged mass (the daemon restarted from its state file) publishes on the second drive."""
+    session = Session.from_path(model_path, aggregate_config=CONFIG)
+    for msg in drive:
+        session.feed(msg)
+    converged = session.current()
+    assert converged.state == "converged"
+    offset = drive[-1].timestamp - drive[0].timestamp + shift_s if shift_s > 0 else shift_s
+    again = [
+        can.Message(
+            timestamp=m.timestamp + offset,
+            arbitration_id=m.arbitration_id,
+            data=m.data,
+            is_extended_id=True,
+        )
+        for m in drive
+    ]
+    after = [p for msg in again for _, p in session.feed(msg)]
+    restarted = Session.from_path(
+        model_path, aggregate_config=CONFIG, held_mass_kg=converged.mass_kg
+    )
+    expected = [p for msg in again for _, p in restarted.feed(msg)]
+    assert len(after) == len(expected) == 21
+    assert [(p.state, p.mass_kg, p.windows_used) for p in after] == [
+        (p.state, p.mass_kg, p.windows_used) for p in expected
+    ]
+    assert after[0].state == "held" and after[0].mass_kg == converged.mass_kg
+    assert session.stats().events["power_cycles"] == 1

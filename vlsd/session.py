@@ -20,9 +20,30 @@ from vlsd.calibration import Calibration
 from vlsd.errors import DataError
 from vlsd.model import LstmModel, load_model
 from vlsd.pipeline import Pipeline, PipelineConfig
-from vlsd.pipeline.core import usable_time
+from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, usable_time
 from vlsd.pipeline.reasons import explain_conditions
 from vlsd.pipeline.signals import SignalReport
+
+POWER_CYCLE_GAP_S = 60.0  # no frame this long: the truck was switched off (a power cycle)
+
+
+class PowerCycles:
+    """Frame times in arrival order; `new(t_s)` says whether that frame begins a new power
+    cycle: the bus was quiet for POWER_CYCLE_GAP_S or more, or time ran back (the logger
+    restarted)."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self._last_t_s: float | None = None
+
+    def new(self, t_s: float) -> bool:
+        last = self._last_t_s
+        cycle = last is not None and (
+            t_s - last >= POWER_CYCLE_GAP_S or t_s < last - BACKWARD_TOLERANCE_S
+        )
+        self._last_t_s = t_s if last is None or cycle else max(last, t_s)
+        self.count += cycle
+        return cycle
 
 
 @dataclass(frozen=True)
@@ -150,6 +171,7 @@ class Session:
         self._not_fed: Counter[str] = Counter()  # error frames, 11-bit or remote frames
         self._observe_dt = 1.0 / config.sample_rate_hz
         self._last_observe_t: float | None = None
+        self._power_cycles = PowerCycles()
 
     @classmethod
     def from_path(
@@ -168,8 +190,12 @@ class Session:
 
     def feed(self, msg: can.Message) -> list[tuple[WindowEstimate, Published]]:
         """One message; per window the pipeline completed with it (usually none), that window's
-        own estimate and the published estimate after it."""
+        own estimate and the published estimate after it. A power cycle inside a log starts the
+        next estimate as a restarted daemon would: the published mass held until it converges."""
         self._messages += 1
+        if usable_time(msg.timestamp) and self._power_cycles.new(msg.timestamp):
+            self._aggregator.new_estimate()
+            self._new_load()
         if msg.is_error_frame:
             self._not_fed["error_frames"] += 1
             return []
@@ -206,7 +232,11 @@ class Session:
         stops = agg.loading_stops
         agg.observe(t_s, p.latest("speed_mps", t_s), p.latest("parking_brake", t_s))
         if agg.loading_stops != stops:
-            p.new_load()
+            self._new_load()
+
+    def _new_load(self) -> None:
+        """A loading stop or a power cycle: the load may have changed."""
+        self._pipeline.new_load()
 
     def current(self) -> Published:
         return self._aggregator.current()
@@ -219,7 +249,8 @@ class Session:
         p = self._pipeline.stats()
         agg = self._aggregator
         counts: dict[str, Any] = {f.name: getattr(p, f.name) for f in fields(p)}
-        counts["events"] = Counter(dict(sorted((p.events + self._not_fed).items())))
+        cycles = Counter(power_cycles=self._power_cycles.count)
+        counts["events"] = Counter(dict(sorted((p.events + self._not_fed + cycles).items())))
         by_count = sorted(agg.rejections.items(), key=lambda kv: (-kv[1], kv[0]))
         return SessionStats(
             messages=self._messages,

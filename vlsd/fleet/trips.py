@@ -5,8 +5,9 @@ The log goes through `vlsd.replay.replay_log` and the daemon's own `Session`, ex
 session, `_Watch` reads what the table needs frame by frame: where a trip ends, which truck this
 is and how far it drove. A trip ends
 
-- at a power cycle: the log goes quiet for `TRIP_GAP_S` or more, or its time runs back (the
-  logger restarted), or
+- at a power cycle (`vlsd.session.PowerCycles`): the log goes quiet for `POWER_CYCLE_GAP_S` or
+  more, or its time runs back (the logger restarted), where the session starts its next
+  estimate too, or
 - at a loading stop: the aggregator's own (a standstill with the parking brake set for
   `AggregateConfig.loading_stop_s`), found in `Session.stats().loading_stops`, looked at once a
   second of frame time; the trip ends where the stop is recognised.
@@ -38,11 +39,9 @@ from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import PGN_ADDRESS_CLAIMED, PGN_TP_CM, PGN_TP_DT
 from vlsd.j1939.tp import BamReassembler
 from vlsd.pipeline.config import PipelineConfig
-from vlsd.pipeline.core import BACKWARD_TOLERANCE_S
 from vlsd.replay import Replay, explain, finite_round, replay_log
-from vlsd.session import Session, SessionStats
+from vlsd.session import PowerCycles, Session, SessionStats
 
-TRIP_GAP_S = 60.0  # the logger quiet this long: the truck was switched off (a power cycle)
 STOP_CHECK_S = 1.0  # frame time between looks at the session's loading-stop count
 MIN_TRIP_M = 10.0  # a trip shorter than this, without a window, is a standstill: no trip
 MAX_STEP_S = 1.0  # speed held at most this long when integrating distance (the pipeline's gap)
@@ -106,7 +105,7 @@ class _Watch:
         self._tp = BamReassembler()
         self._stops = 0
         self._next_check = -math.inf
-        self._last_t: float | None = None
+        self._power_cycles = PowerCycles()
         self._speed_t: float | None = None
         self._speed_mps = 0.0
         self.trip = _Trip(self.session.stats())
@@ -114,15 +113,12 @@ class _Watch:
     def through(self, messages: Iterator[can.Message]) -> Iterable[can.Message]:
         for msg in messages:
             t_s = msg.timestamp
-            last = self._last_t
-            if last is not None and (t_s - last >= TRIP_GAP_S or t_s < last - BACKWARD_TOLERANCE_S):
+            if self._power_cycles.new(t_s):
                 self.close("power cycle")
                 self._speed_t = None
                 self._next_check = t_s + STOP_CHECK_S
             elif t_s >= self._next_check:
                 self._check_stop(t_s)
-            if last is None or t_s > last or t_s < last - BACKWARD_TOLERANCE_S:
-                self._last_t = t_s
             trip = self.trip
             if trip.start_s is None:
                 trip.start_s = t_s
@@ -289,7 +285,6 @@ def failed_row(path: str, reason: str) -> dict[str, Any]:
 
 
 __all__ = [
-    "TRIP_GAP_S",
     "FleetJob",
     "failed_row",
     "file_label",
