@@ -72,7 +72,7 @@ def members(base: TrainConfig, args: argparse.Namespace) -> list[Member]:
     return out
 
 
-def _train_member(
+def train_member(
     data: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]], member: Member
 ) -> TrainResult:
     """One task: train one network (quietly: many run at once)."""
@@ -86,7 +86,7 @@ def train_members(
     """Every member trained on `ds`, as tasks of `mapper`, in the order of `grid`."""
     xt, yt, xv, yv = ds.split()
     cpus = max(m.config.threads for m in grid)
-    return list(mapper(_train_member, grid, shared=(xt, yt, xv, yv, metadata), cpus_per_task=cpus))
+    return list(mapper(train_member, grid, shared=(xt, yt, xv, yv, metadata), cpus_per_task=cpus))
 
 
 def heldout_trace(seed: int, duration_s: float = HELDOUT_DURATION_S) -> SpeedTrace:
@@ -311,5 +311,6 @@ __all__ = [
     "pick",
     "run_sweep",
     "test_cycle_windows",
+    "train_member",
     "train_members",
 ]
