@@ -111,6 +111,7 @@ def mutate(doc: dict[str, object], path: str, value: object) -> dict[str, object
         ("combination", "tractor-semitrailer", ["wheels.trailer_tyres", "semitrailer"]),
         ("body", None, ["body", "missing"]),
         ("name", "Class 2", ["name", "lower-case"]),
+        ("masses.protocol_load_kg", 40_000, ["masses.protocol_load_kg", "(0, 33200]"]),
     ],
 )
 def test_a_bad_profile_is_refused_in_one_line_naming_file_and_key(
@@ -268,19 +269,26 @@ def test_the_tractor_is_gated_in_its_top_gear_and_replayed_with_its_model(
 
 
 @pytest.mark.parametrize(
-    "argv",
+    ("argv", "named"),
     [
-        ("demo", "--truck", "class5-tractor"),
-        ("train", "--truck", "class5-tractor", "-o", "x.npz"),
-        ("evaluate", "--truck", "class5-tractor"),
-        ("simulate", "cycle", "--truck", "nonesuch", "--mass-kg", "9000", "-o", "x.log"),
+        # the tractor's loads end at its 40 t maximum: 24.271 t above its curb mass
+        (("train", "--truck", "class5-tractor", "--range-t", "25", "-o", "x.npz"), "24.271"),
+        (("train", "--truck", "nonesuch", "-o", "x.npz"), "nonesuch"),
+        # a class-2 model for the tractor's test cycles
+        (("evaluate", "--truck", "class5-tractor", str(shipped("N1"))), "class5-tractor"),
+        (
+            ("simulate", "cycle", "--truck", "nonesuch", "--mass-kg", "9000", "-o", "x.log"),
+            "nonesuch",
+        ),
     ],
 )
-def test_commands_say_in_one_line_what_they_cannot_do_for_a_truck(argv: tuple[str, ...]) -> None:
+def test_commands_say_in_one_line_what_they_cannot_do_for_a_truck(
+    argv: tuple[str, ...], named: str
+) -> None:
     done = vlsd(*argv)
     errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
     assert done.returncode in (64, 65, 78) and len(errors) == 1 and "Traceback" not in done.stderr
-    assert "class5-tractor" in errors[0] or "nonesuch" in errors[0]
+    assert named in errors[0]
 
 
 def test_the_daemon_refuses_a_model_made_for_another_truck(tmp_path: Path) -> None:

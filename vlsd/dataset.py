@@ -27,7 +27,7 @@ from vlsd.sim.drivers import GRID_INITIAL_SPEEDS_KMH, Manoeuvre, training_grid
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.scenario import Run, RunSpec
 from vlsd.sim.traffic import Frame
-from vlsd.truck import REFERENCE_TRUCK
+from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
 CURB_KG = REFERENCE_TRUCK.curb_mass_kg
 VALIDATION_EVERY = 8  # 1 run in 8 -> 495 of 3,960, as in the paper
@@ -36,14 +36,15 @@ CONDITIONS = ("flat", "random", "roads")
 RunMap = Callable[[Callable[..., Any], list[Any]], Iterable[Any]]
 
 
-def range_masses(range_t: float, count: int = 9) -> list[float]:
-    """`count` masses evenly spaced over R = [curb, curb + range_t tonnes]."""
-    return [CURB_KG + j * range_t * 1000.0 / (count - 1) for j in range(count)]
+def range_masses(range_t: float, count: int = 9, curb_kg: float = CURB_KG) -> list[float]:
+    """`count` masses evenly spaced over R = [curb, curb + range_t tonnes] (curb: the class-2
+    reference truck's 6.8 t unless given)."""
+    return [curb_kg + j * range_t * 1000.0 / (count - 1) for j in range(count)]
 
 
 @dataclass(frozen=True)
 class DatasetSpec:
-    range_t: float  # R_i = [6.8, 6.8 + range_t] t
+    range_t: float  # R_i = [curb, curb + range_t] t (the paper: [6.8, 6.8 + i] t)
     masses: int = 9
     seed: int = 0
     manoeuvre_stride: int = 1  # 1: the whole 440-run grid; n: every n-th manoeuvre (tests)
@@ -63,6 +64,8 @@ class DatasetSpec:
     # "roads": random roads as "random", in still air (a window cannot tell a steady wind from
     # mass; the published estimate's trip fit does, vlsd.tripfit).
     conditions: str = "flat"
+    # The truck simulated (a profile's `params`; default the class-2 reference truck)
+    params: TruckParams = REFERENCE_TRUCK
 
     def __post_init__(self) -> None:
         if self.conditions not in CONDITIONS:
@@ -101,7 +104,8 @@ class DatasetSpec:
         """(mass_kg, seed, manoeuvre, lead_in_s, is_validation) for every run, in a fixed order."""
         grid = training_grid(self.initial_speeds_kmh)[:: self.manoeuvre_stride]
         out = []
-        for i, mass in enumerate(range_masses(self.range_t, self.masses)):
+        masses = range_masses(self.range_t, self.masses, self.params.curb_mass_kg)
+        for i, mass in enumerate(masses):
             for j, m in enumerate(grid):
                 k = i * len(grid) + j
                 seed = self.seed * 1_000_003 + k
@@ -189,12 +193,12 @@ def road_and_wind_spec(
 
 
 def _one_run(
-    args: tuple[float, int, Manoeuvre, float, SensorConfig, PipelineConfig, str, str],
+    args: tuple[float, int, Manoeuvre, float, SensorConfig, PipelineConfig, str, str, TruckParams],
 ) -> tuple[list[np.ndarray], dict[str, int]]:
-    mass, seed, manoeuvre, lead_in_s, sensors, config, road, wind = args
+    mass, seed, manoeuvre, lead_in_s, sensors, config, road, wind, params = args
     from vlsd.sim.scenario import ManoeuvreRun
 
-    spec = road_and_wind_spec(mass, seed, road, wind, sensors=sensors)
+    spec = road_and_wind_spec(mass, seed, road, wind, sensors=sensors, params=params)
     run: Run = ManoeuvreRun(spec, manoeuvre, lead_in_s=lead_in_s)
     windows, pipeline = windows_of(run.frames(), config)
     return [w.x for w in windows], dict(pipeline.stats().rejections)
@@ -225,7 +229,7 @@ def build(
         return load(path, key)
     runs = spec.runs()
     jobs = [
-        (mass, seed, m, lead, spec.sensors, config, *spec.run_conditions(k))
+        (mass, seed, m, lead, spec.sensors, config, *spec.run_conditions(k), spec.params)
         for k, (mass, seed, m, lead, _v) in enumerate(runs)
     ]
     xs: list[np.ndarray] = []

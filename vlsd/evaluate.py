@@ -26,7 +26,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -37,10 +37,15 @@ from vlsd.progress import Progress
 from vlsd.rls import RlsMassEstimator, RlsMassGradeEstimator
 from vlsd.session import Session
 from vlsd.sim.cycle import TEST_WINDOWS
+from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import CycleRun
 from vlsd.truck import REFERENCE_TRUCK
 
+if TYPE_CHECKING:
+    from vlsd.truck.profile import TruckProfile
+
+# The class-2 truck's; another truck's are its profile's `test_masses()` (`vlsd evaluate --truck`)
 TEST_MASSES = tuple(REFERENCE_TRUCK.curb_mass_kg + 200.0 * k for k in range(21))
 FLAGGED = ("braking", "speed_low", "speed_high")
 # The issue's conditions, in its order; `vlsd evaluate --conditions` defaults to all of them.
@@ -125,12 +130,17 @@ def condition_cycle(
     seed: int = 0,
     condition: Condition = Condition("flat"),
     published: Mapping[str, LstmModel] | None = None,
+    truck: TruckProfile | None = None,
 ) -> CycleResult:
     """One simulated test cycle under `condition`: the T1-T6 windows cut by a pipeline of each
-    of `configs`, and the published estimate of each of `published` through a `Session`."""
+    of `configs`, and the published estimate of each of `published` through a `Session`; the
+    truck of profile `truck` (default: the class-2 reference truck)."""
     road_seed = seed + ROAD_SEED_OFFSET
     road, wind = condition.specs(road_seed)
-    spec = road_and_wind_spec(mass_kg, seed, road, wind, road_seed)
+    kw = {}
+    if truck is not None:
+        kw = {"params": truck.params, "sensors": SensorConfig(gearbox=truck.gearbox)}
+    spec = road_and_wind_spec(mass_kg, seed, road, wind, road_seed, **kw)
     run = CycleRun(spec)
     pipelines = {key: _window_pipeline(cfg) for key, cfg in configs.items()}
     rate = {key: cfg.sample_rate_hz for key, cfg in configs.items()}
@@ -189,11 +199,13 @@ def _job(args: tuple[float, dict[str, Any], int]) -> list[TestWindow]:
 
 
 def _condition_job(
-    args: tuple[float, dict[str, dict[str, Any]], int, str, dict[str, LstmModel]],
+    args: tuple[
+        float, dict[str, dict[str, Any]], int, str, dict[str, LstmModel], TruckProfile | None
+    ],
 ) -> CycleResult:
-    mass, cfgs, seed, condition, models = args
+    mass, cfgs, seed, condition, models, truck = args
     configs = {key: PipelineConfig(**c) for key, c in cfgs.items()}
-    return condition_cycle(mass, configs, seed, Condition(condition), models)
+    return condition_cycle(mass, configs, seed, Condition(condition), models, truck)
 
 
 def test_set(
@@ -215,6 +227,7 @@ def condition_set(
     published: Mapping[str, LstmModel] | None = None,
     workers: int | None = None,
     progress: bool | None = None,
+    truck: TruckProfile | None = None,
 ) -> list[CycleResult]:
     """`condition_cycle` at every mass (seed `seed * 1000 + k` for the k-th, as `test_set`);
     each model of `published` only at the masses of its own range."""
@@ -222,7 +235,7 @@ def condition_set(
     jobs = []
     for k, m in enumerate(masses):
         mine = {n: model for n, model in (published or {}).items() if _in_range(m, model)}
-        jobs.append((m, cfgs, seed * 1000 + k, condition.name, mine))
+        jobs.append((m, cfgs, seed * 1000 + k, condition.name, mine, truck))
     label = f"test cycles, {condition.name}"
     return list(_pool(_condition_job, jobs, workers, label, progress))
 
@@ -311,15 +324,15 @@ def evaluate(
         for name in list(models):
             key = f"RLS@{name}"
             lo, hi = ranges[name]
-            r = RlsMassEstimator(initial_mass_kg=(lo + hi) / 2)
+            r = RlsMassEstimator(rls.params, initial_mass_kg=(lo + hi) / 2)
             estimates[key] = {(w.mass_kg, w.name): r.estimate_window(w.x) for w in present}  # type: ignore[arg-type]
             ranges[key] = (lo, hi)
-            grade = RlsMassGradeEstimator(initial_mass_kg=(lo + hi) / 2)
+            grade = RlsMassGradeEstimator(rls.params, initial_mass_kg=(lo + hi) / 2)
             estimates[f"RLS+grade@{name}"] = _rls_estimates(grade, present)
             ranges[f"RLS+grade@{name}"] = (lo, hi)
             if accel_windows is not None:
                 measured = RlsMassGradeEstimator(
-                    initial_mass_kg=(lo + hi) / 2, grade_from="accelerometer"
+                    rls.params, initial_mass_kg=(lo + hi) / 2, grade_from="accelerometer"
                 )
                 accel_present = [w for w in accel_windows if w.x is not None]
                 estimates[f"RLS+accel grade@{name}"] = _rls_estimates(measured, accel_present)
@@ -393,12 +406,13 @@ def evaluate_conditions(
     workers: int | None = None,
     progress: bool | None = None,
     published: Sequence[str] | None = None,
+    truck: TruckProfile | None = None,
 ) -> dict[str, Any]:
     """The protocol under each condition: T1-T6 tables of the models (grouped by the pipeline
     each was trained behind) and, with `rls`, of the RLS baselines, and the published estimate
     of the models named in `published` (default: all). The top-level `table`, `estimates` and
     `gate` are the flat road's (or the first condition's), as before conditions existed;
-    `conditions` holds them all."""
+    `conditions` holds them all. `truck`: the profile simulated (default: the class-2 truck)."""
     conditions = [Condition(c) for c in CONDITIONS] if conditions is None else conditions
     if not conditions:
         raise ValueError("Expected at least one condition, but got none.")
@@ -415,13 +429,13 @@ def evaluate_conditions(
     per_condition: dict[str, Any] = {}
     for cond in conditions:
         publishing = {n: models[n] for n in (models if published is None else published)}
-        cycles = condition_set(configs, cond, masses, seed, publishing, workers, progress)
+        cycles = condition_set(configs, cond, masses, seed, publishing, workers, progress, truck)
         part_all: dict[str, dict[str, Any]] = {"table": {}, "estimates": {}, "gate": {}}
         for key, names in by_config.items():
             part = evaluate(
                 {n: models[n] for n in names},
                 [w for c in cycles for w in c.windows[key]],
-                RlsMassEstimator() if rls else None,
+                RlsMassEstimator(truck.params if truck else REFERENCE_TRUCK) if rls else None,
                 [w for c in cycles for w in c.windows[ACCEL_KEY]] if rls else None,
             )
             for k in part_all:

@@ -11,13 +11,10 @@ import logging
 import os
 import sys
 import traceback
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from vlsd import __version__
 from vlsd.errors import DataError, UsageError, VlsdError
-
-if TYPE_CHECKING:
-    from vlsd.truck.profile import TruckProfile
 
 # name -> (module under vlsd.cli, the line `vlsd --help` shows for it)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -115,21 +112,6 @@ def chosen_model(given: str | None) -> str:
             "installed; give --model PATH"
         )
     return str(path)
-
-
-def reference_truck_only(spec: str, command: str) -> TruckProfile:
-    """The profile of `--truck`, refused unless it is the reference truck: what `command`
-    simulates (the training grid, the test cycle) takes no other truck yet."""
-    from vlsd.truck import REFERENCE_TRUCK
-    from vlsd.truck.profile import DEFAULT_PROFILE, load_profile
-
-    profile = load_profile(spec)
-    if profile.params != REFERENCE_TRUCK:
-        raise UsageError(
-            f"{command} --truck: expected {DEFAULT_PROFILE} (the {command} simulation takes the "
-            f"reference truck only so far), but got {profile.name}"
-        )
-    return profile
 
 
 def chosen_command(argv: list[str]) -> str:

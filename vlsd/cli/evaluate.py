@@ -5,24 +5,37 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from vlsd.cli import add_command, add_truck_option, reference_truck_only, require_extra
+from vlsd.cli import add_command, add_truck_option, require_extra
 from vlsd.errors import UsageError
+
+if TYPE_CHECKING:
+    from vlsd.truck.profile import TruckProfile
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = add_command(
         sub,
         "evaluate",
-        "Simulate the tailored WLTC class 2 at 21 masses (curb + 0..4000 kg), cut "
-        "the windows T1-T6 and report, per network, the max |error| in each window over its "
-        "mass range, for the LSTM and the RLS baselines, and the published estimate's worst "
-        "error, on each road and wind condition. Writes evaluation.{md,json,png}.",
+        "Simulate the tailored WLTC class 2 at 21 masses (curb + 0..4000 kg for the class-2 "
+        "truck, another profile's curb + 0..its protocol_load_kg, --truck), cut the windows "
+        "T1-T6 and report, per network, the max |error| in each window over its mass range, "
+        "for the LSTM and the RLS baselines, and the published estimate's worst error, on each "
+        "road and wind condition. Writes evaluation.{md,json,png}.",
     )
-    p.add_argument("models", nargs="*", help="model files (default: the shipped N1-N4)")
+    p.add_argument(
+        "models", nargs="*", help="model files (default: the shipped N1-N4 of class2-rigid)"
+    )
     p.add_argument("-o", "--output", default="out/evaluation", help="folder for md/json/png")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--mass-step-kg", type=float, default=200.0, help="test mass spacing")
+    p.add_argument(
+        "--mass-step-kg",
+        type=float,
+        default=None,
+        help="test mass spacing (default: 21 masses, 200 kg for class2-rigid, 1,200 kg for "
+        "class5-tractor)",
+    )
     p.add_argument("--no-rls", action="store_true", help="skip the RLS baseline")
     p.add_argument("--workers", type=int, default=None)
     add_truck_option(p)
@@ -42,22 +55,36 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_do_evaluate)
 
 
+def test_masses(truck: TruckProfile, step_kg: float | None = None) -> list[float]:
+    """The protocol's test masses for `truck`: curb + 0, step, ... up to its `protocol_load_kg`
+    (default step: 21 masses, the class-2 truck's 200 kg)."""
+    if step_kg is None:
+        return list(truck.test_masses())
+    curb = truck.params.curb_mass_kg
+    return [curb + k * step_kg for k in range(int(truck.protocol_load_kg / step_kg) + 1)]
+
+
 def _do_evaluate(args: argparse.Namespace) -> int:
     require_extra("matplotlib", "vlsd evaluate (its evaluation.png)")
     from vlsd import models as shipped
     from vlsd.evaluate import CONDITIONS, Condition, evaluate_conditions, markdown, write
     from vlsd.model.file import load_model
-    from vlsd.truck import REFERENCE_TRUCK
-    from vlsd.truck.profile import check_model_profile
+    from vlsd.truck.profile import DEFAULT_PROFILE, check_model_profile, load_profile
 
-    truck = reference_truck_only(args.truck, "evaluate")
-    paths = {Path(m).stem: Path(m) for m in args.models} or shipped.available()
+    truck = load_profile(args.truck)
+    paths = {Path(m).stem: Path(m) for m in args.models}
+    if not paths and truck.name == DEFAULT_PROFILE:
+        paths = shipped.available()
     if not paths:
-        raise UsageError("no models: expected model files, or the shipped vlsd/models/N*.npz")
+        raise UsageError(
+            "no models: expected model files, or the shipped vlsd/models/N*.npz"
+            if truck.name == DEFAULT_PROFILE
+            else f"no models: expected model files made for truck profile {truck.name}"
+        )
     models = {name: load_model(str(p)) for name, p in paths.items()}
     for name, m in models.items():
         check_model_profile(m.metadata, truck, f"model {paths[name]}")
-    if args.mass_step_kg <= 0:
+    if args.mass_step_kg is not None and args.mass_step_kg <= 0:
         raise UsageError(f"--mass-step-kg: expected > 0, but got {args.mass_step_kg}")
     try:
         names = CONDITIONS if args.conditions is None else args.conditions.split(",")
@@ -72,8 +99,7 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--published: expected names among {', '.join(models)}, but got {unknown}"
         )
-    curb = REFERENCE_TRUCK.curb_mass_kg
-    masses = [curb + k * args.mass_step_kg for k in range(int(4000 / args.mass_step_kg) + 1)]
+    masses = test_masses(truck, args.mass_step_kg)
     result = evaluate_conditions(
         models,
         conditions,
@@ -82,6 +108,7 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         rls=not args.no_rls,
         workers=args.workers,
         published=published,
+        truck=None if truck.name == DEFAULT_PROFILE else truck,
     )
     paths_out = write(result, args.output)
     print(markdown(result))

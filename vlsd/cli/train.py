@@ -12,11 +12,12 @@ from functools import partial
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from vlsd.cli import add_truck_option, reference_truck_only
+from vlsd.cli import add_truck_option
 from vlsd.errors import UsageError, check_writable
 
 if TYPE_CHECKING:
     from vlsd.train.loop import TrainConfig
+    from vlsd.truck.profile import TruckProfile
 
 T = TypeVar("T")
 
@@ -35,9 +36,16 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "train",
         help="train the mass network on a simulated training grid",
         description="Simulate the paper's grid (9 masses x 440 manoeuvres over R_i = "
-        "[6.8, 6.8 + i] t), run its CAN traffic through the pipeline, and train the LSTM.",
+        "[curb, curb + i] t; [6.8, 6.8 + i] t for the class-2 truck) of the truck profile "
+        "(--truck), run its CAN traffic through the pipeline, and train the LSTM.",
     )
-    p.add_argument("--range-t", type=float, default=4.0, help="load range in tonnes (R_i)")
+    p.add_argument(
+        "--range-t",
+        type=float,
+        default=None,
+        help="load range in tonnes above curb mass (R_i; default: the profile's widest "
+        "protocol range, 4 for class2-rigid, 24 for class5-tractor)",
+    )
     p.add_argument("-o", "--output", required=True, help="model file to write (.npz)")
     add_training_options(p)
     p.add_argument("--stride", type=int, default=1, help="use every n-th manoeuvre (quick runs)")
@@ -230,6 +238,14 @@ def train_config(args: argparse.Namespace) -> TrainConfig:
     )
 
 
+def range_limit_t(truck: TruckProfile) -> float:
+    """The widest load range `vlsd train` takes for a truck, in tonnes: up to its maximum laden
+    mass, and at least 10 t (the class-2 truck's limit) within the simulator's mass bound."""
+    p = truck.params
+    load_t = (p.max_laden_mass_kg - p.curb_mass_kg) / 1000.0
+    return min(max(10.0, load_t), (p.max_mass_kg - p.curb_mass_kg) / 1000.0)
+
+
 def _do_train(args: argparse.Namespace) -> int:
     try:
         import torch  # noqa: F401
@@ -239,22 +255,29 @@ def _do_train(args: argparse.Namespace) -> int:
         ) from None
     from vlsd.dataset import DatasetSpec, build, range_masses
     from vlsd.pipeline import FEATURES, PipelineConfig
+    from vlsd.sim.ecu import SensorConfig
     from vlsd.train.loop import train
-    from vlsd.truck import REFERENCE_TRUCK
-    from vlsd.truck.profile import METADATA_KEY
+    from vlsd.truck.profile import DEFAULT_PROFILE, METADATA_KEY, load_profile
 
-    truck = reference_truck_only(args.truck, "train")
-    if not 0 < args.range_t <= 10:
-        raise UsageError(f"--range-t: expected a load range in (0, 10] t, but got {args.range_t}")
+    truck = load_profile(args.truck)
+    params = truck.params
+    range_t = truck.protocol_ranges()[-1] if args.range_t is None else args.range_t
+    limit_t = range_limit_t(truck)
+    if not 0 < range_t <= limit_t:
+        raise UsageError(
+            f"--range-t: expected a load range in (0, {limit_t:g}] t, but got {range_t}"
+        )
     if not args.output.endswith(".npz"):
         raise UsageError(f"--output: expected a .npz model file, but got {args.output}")
     check_writable(args.output)
-    config = PipelineConfig(accel_source=args.accel_source)
+    config = PipelineConfig(accel_source=args.accel_source, top_gear=params.top_gear)
     spec = DatasetSpec(
-        range_t=args.range_t,
+        range_t=range_t,
         seed=args.seed,
         manoeuvre_stride=args.stride,
         conditions=args.conditions,
+        sensors=SensorConfig(gearbox=truck.gearbox),
+        params=params,
     )
     progress = None if not args.no_progress else False
     ds = build(spec, config, workers=args.workers, progress=progress, map_runs=run_map(args))
@@ -262,21 +285,23 @@ def _do_train(args: argparse.Namespace) -> int:
     if len(xt) == 0 or len(xv) == 0:
         raise UsageError(f"the grid gave {len(xt)} training and {len(xv)} validation windows")
     print(f"dataset {ds.digest}: {len(xt)} training, {len(xv)} validation windows", file=sys.stderr)
-    masses = range_masses(args.range_t)
+    masses = range_masses(range_t, curb_kg=params.curb_mass_kg)
     metadata = {
         **config.spec(),
         "feature_units": [f.rsplit("_", 1)[-1] for f in FEATURES],
         "mass_range_kg": [masses[0], masses[-1]],
         METADATA_KEY: truck.metadata(),
         "truck": {
-            "name": "reference truck (VECTO class 2 rigid 4x2, docs/simulator.md)",
-            "curb_mass_kg": REFERENCE_TRUCK.curb_mass_kg,
-            "top_gear": REFERENCE_TRUCK.top_gear,
-            "reference_torque_nm": REFERENCE_TRUCK.reference_torque_nm,
+            "name": "reference truck (VECTO class 2 rigid 4x2, docs/simulator.md)"
+            if truck.name == DEFAULT_PROFILE
+            else truck.description,
+            "curb_mass_kg": params.curb_mass_kg,
+            "top_gear": params.top_gear,
+            "reference_torque_nm": params.reference_torque_nm,
         },
         "dataset": {
             "digest": ds.digest,
-            "range_t": args.range_t,
+            "range_t": range_t,
             "stride": args.stride,
             "seed": args.seed,
             "conditions": args.conditions,

@@ -49,6 +49,22 @@ class TruckProfile:
     combination: str  # "rigid" or "tractor-semitrailer"
     gearbox: str  # "manual" or "automated"
     params: TruckParams
+    # The paper's protocol over this truck (`protocol_ranges`): the widest load range, in kg
+    # above curb mass. Not part of the digest: it decides no simulated byte.
+    protocol_load_kg: float = 4000.0
+
+    def protocol_ranges(self, count: int = 4) -> tuple[float, ...]:
+        """The load ranges of the paper's protocol in tonnes, nested as the paper's
+        R_i = [curb, curb + i t]: R_i = curb + [0, i / count of `protocol_load_kg`]."""
+        return tuple(
+            round(self.protocol_load_kg * i / count / 1000.0, 6) for i in range(1, count + 1)
+        )
+
+    def test_masses(self, count: int = 21) -> tuple[float, ...]:
+        """`count` masses evenly spaced over curb + [0, `protocol_load_kg`] (the paper's 21 at
+        200 kg steps for the class-2 truck)."""
+        step = self.protocol_load_kg / (count - 1)
+        return tuple(self.params.curb_mass_kg + step * k for k in range(count))
 
     @property
     def digest(self) -> str:
@@ -178,12 +194,13 @@ def _parse(data: object) -> TruckProfile:
     curb = _num(m, "curb_mass_kg", 500.0, 100_000.0)
     laden = _num(m, "max_laden_mass_kg", 500.0, 100_000.0)
     limit = _num(m, "max_mass_kg", 500.0, 100_000.0)
-    m.done()
     if not curb < laden <= limit:
         raise ConfigError(
             "masses: expected curb_mass_kg < max_laden_mass_kg <= max_mass_kg, "
             f"but got {curb:g}, {laden:g} and {limit:g}"
         )
+    protocol_load = _num(m, "protocol_load_kg", 0.0, limit - curb, default=laden - curb)
+    m.done()
 
     e = top.section("engine")
     _missing(top, "engine", "a mapping of keys")
@@ -288,7 +305,9 @@ def _parse(data: object) -> TruckProfile:
         )
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
-    return TruckProfile(name, description, vehicle_class, combination, gearbox, params)
+    return TruckProfile(
+        name, description, vehicle_class, combination, gearbox, params, protocol_load
+    )
 
 
 # -- models and profiles ----------------------------------------------------------------------

@@ -13,6 +13,8 @@ masses:
   curb_mass_kg: 6800         # the seed paper's truck (VECTO: 4,670 kg chassis + 1,900 kg body)
   max_laden_mass_kg: 11990   # VECTO: gross vehicle mass rating 11.99 t
   max_mass_kg: 40000         # plausibility bound of the simulator (not a property of the truck)
+  # the paper's protocol: R_1..R_4 = curb + [0, 1..4 t], test masses curb + 0..4,000 kg
+  protocol_load_kg: 4000
 
 engine:                      # VECTO: 6.87 l, 175 kW at 2,200 rpm (175kW.vfld)
   speed_rpm:           [600, 800, 1000, 1200, 1400, 1600, 1800, 2000, 2200, 2400, 2500, 2600]

@@ -16,6 +16,8 @@ masses:
   curb_mass_kg: 15729        # [VVEH] tractor curb 8,229 kg + [ST1] semitrailer curb 7,500 kg
   max_laden_mass_kg: 40000   # [ST1] max_gcm 40,000 kg (EU Directive 96/53/EC)
   max_mass_kg: 40000         # plausibility bound of the simulator: the legal maximum
+  # the paper's protocol, nested as its R_i: R_1..R_4 = curb + [0, 6/12/18/24 t] (15.7-39.7 t)
+  protocol_load_kg: 24000
 
 engine:                      # [DECL] 325 kW 12.7 l, FullLoadAndDragCurve read at its corners
   speed_rpm:           [600, 800, 1000, 1200, 1400, 1600, 1800, 2000, 2100, 2200]
