@@ -291,11 +291,16 @@ def read_frames(path: str | Path, stats: Counter[str] | None = None) -> tuple[Fr
 
 
 def decode(group: Group, data: np.ndarray) -> dict[str, np.ndarray]:
-    """The group's fields of each payload row (uint8 (n, 8), 0xFF past the frame's end), in its
-    features' units; NaN where the raw value is "not available" or an error."""
+    """The fields of a single-frame group (its fields within 8 bytes) in each payload row
+    (uint8 (n, 8), 0xFF past the frame's end), in its features' units; NaN where the raw value
+    is "not available" or an error."""
     words = np.ascontiguousarray(data[:, :DATA_WIDTH]).view("<u8")[:, 0]
     out: dict[str, np.ndarray] = {}
     for f in group.fields:
+        if f.start + f.length > 8 * DATA_WIDTH:
+            raise ValueError(
+                f"Expected a single-frame group, but {group.name}.{f.feature} lies past byte 8."
+            )
         raw = (words >> np.uint64(f.start)) & np.uint64(f.mask)
         value = raw.astype(np.float64) * f.scale + f.offset
         out[f.feature] = np.where(raw <= f.max_valid, value, math.nan)

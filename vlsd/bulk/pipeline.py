@@ -23,8 +23,8 @@ What the pipeline does per frame splits into what arrays can do and what they ca
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
@@ -49,33 +49,35 @@ class History:
     signal: Signal
     forgets: bool = True
     idx: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
-    seg: list[int] = field(default_factory=list)
-    value: list[float] = field(default_factory=list)
-    t_valid: list[float] = field(default_factory=list)
-    t_missing: list[float] = field(default_factory=list)
-    sa: list[int] = field(default_factory=list)
+    # arrays, or lists while a loop records them
+    seg: np.ndarray | list[int] = field(default_factory=list)
+    value: np.ndarray | list[float] = field(default_factory=list)
+    t_valid: np.ndarray | list[float] = field(default_factory=list)
+    t_missing: np.ndarray | list[float] = field(default_factory=list)
+    sa: np.ndarray | list[int] = field(default_factory=list)
     first_valid: int | None = None  # the frame of the first valid value (valid_from not empty)
 
     def record(self) -> None:
         s = self.signal
-        self.value.append(s.value)
-        self.t_valid.append(s.t_valid)
-        self.t_missing.append(s.t_missing)
-        self.sa.append(s.sa)
+        cast(list, self.value).append(s.value)
+        cast(list, self.t_valid).append(s.t_valid)
+        cast(list, self.t_missing).append(s.t_missing)
+        cast(list, self.sa).append(s.sa)
 
-    def load(self, pos: int, seg: int) -> None:
-        """Set the signal to its state after its first `pos` offers, in segment `seg`."""
-        s = self.signal
-        p = pos - 1
-        if p < 0:
-            s.value, s.t_valid, s.t_missing, s.sa = 0.0, NEG_INF, NEG_INF, NO_SOURCE
-        elif self.forgets and self.seg[p] != seg:
-            s.value, s.t_valid, s.t_missing, s.sa = self.value[p], NEG_INF, NEG_INF, NO_SOURCE
-        else:
-            s.value = self.value[p]
-            s.t_valid = self.t_valid[p]
-            s.t_missing = self.t_missing[p]
-            s.sa = self.sa[p]
+    def states(self, pos: np.ndarray, seg: np.ndarray) -> list[tuple[float, float, float, int]]:
+        """The signal's (value, t_valid, t_missing, sa) after its first `pos` offers, in segment
+        `seg`, for each of many (pos, seg)."""
+        if not len(self.idx):
+            return [(0.0, NEG_INF, NEG_INF, NO_SOURCE)] * len(pos)
+        p = np.maximum(pos - 1, 0)
+        none = pos == 0
+        forgot = none | (self.forgets & (np.asarray(self.seg)[p] != seg))
+        value = np.where(none, 0.0, np.asarray(self.value)[p])
+        t_valid = np.where(forgot, NEG_INF, np.asarray(self.t_valid)[p])
+        t_missing = np.where(forgot, NEG_INF, np.asarray(self.t_missing)[p])
+        sa = np.where(forgot, NO_SOURCE, np.asarray(self.sa)[p])
+        columns = (value.tolist(), t_valid.tolist(), t_missing.tolist(), sa.tolist())
+        return list(zip(*columns, strict=True))
 
 
 @dataclass
@@ -108,17 +110,55 @@ def _vectorised(h: History, o: _Offers) -> None:
     lv = np.maximum(last_valid, 0)
     lm = np.maximum(last_missing, 0)
     h.idx = o.idx
-    h.seg = o.seg.tolist()
-    h.value = np.where(last_valid >= 0, o.v[lv], 0.0).tolist()
-    h.t_valid = np.where(in_seg, o.t[lv], NEG_INF).tolist()
-    h.t_missing = np.where(last_missing >= seg_start, o.t[lm], NEG_INF).tolist()
-    h.sa = np.where(in_seg, only, NO_SOURCE).tolist()
+    h.seg = o.seg
+    h.value = np.where(last_valid >= 0, o.v[lv], 0.0)
+    h.t_valid = np.where(in_seg, o.t[lv], NEG_INF)
+    h.t_missing = np.where(last_missing >= seg_start, o.t[lm], NEG_INF)
+    h.sa = np.where(in_seg, only, NO_SOURCE)
     s = h.signal
     s.valid_from.update(senders.tolist())
     s.missing_from.update(np.unique(o.sa[~valid]).tolist())
     if valid.any():
         s.peak = max(s.peak, float(o.v[valid].max()))
         h.first_valid = int(o.idx[valid][0])
+
+
+def time_breaks(
+    t: np.ndarray, gap_s: float, at_least: bool = False
+) -> tuple[list[int], list[int], np.ndarray, float | None]:
+    """Where frame times break: backward jumps (earlier than the latest time so far by more
+    than BACKWARD_TOLERANCE_S, which start afresh from that frame's time) and gaps (later than
+    it by more than `gap_s`, or `at_least` that much); the running maximum of time since the
+    last jump; and the latest time at the end (None without frames)."""
+    n = len(t)
+    jumps: list[int] = []
+    gaps: list[int] = []
+    cummax = np.empty(n)
+    last: float | None = None
+    pos = 0
+    while pos < n:
+        end = min(n, pos + CHUNK)
+        part = t[pos:end]
+        m = np.maximum.accumulate(part)
+        if last is not None:
+            m = np.maximum(m, last)
+        prev = np.concatenate(([math.nan if last is None else last], m[:-1]))
+        with np.errstate(invalid="ignore"):
+            jump = np.flatnonzero(part < prev - BACKWARD_TOLERANCE_S)
+            gap = part - prev >= gap_s if at_least else part - prev > gap_s
+        if len(jump):
+            j = int(jump[0])
+            gaps.extend((np.flatnonzero(gap[:j]) + pos).tolist())
+            cummax[pos : pos + j] = m[:j]
+            jumps.append(pos + j)
+            cummax[pos + j] = last = float(t[pos + j])
+            pos += j + 1
+        else:
+            gaps.extend((np.flatnonzero(gap) + pos).tolist())
+            cummax[pos:end] = m
+            last = float(m[-1])
+            pos = end
+    return jumps, gaps, cummax, last
 
 
 def _ticks(t0: float, t_max: float, dt: float) -> np.ndarray:
@@ -159,20 +199,6 @@ def _observations(t: np.ndarray, dt: float) -> list[int]:
         i = j
 
 
-class _Msg:
-    """What `Session.feed` reads of a message, for the frames the bulk run feeds it."""
-
-    __slots__ = ("timestamp", "arbitration_id", "data")
-    is_error_frame = False
-    is_extended_id = True
-    is_remote_frame = False
-
-    def __init__(self, timestamp: float, arbitration_id: int, data: bytes) -> None:
-        self.timestamp = timestamp
-        self.arbitration_id = arbitration_id
-        self.data = data
-
-
 class BulkPipeline:
     """A `Pipeline` run over a whole log's arrays (`load`), then fed by its session the frames
     where something happens (`events`), in order."""
@@ -186,9 +212,10 @@ class BulkPipeline:
         self._frames: Frames | None = None
 
     # -- preparing the whole log
-    def load(self, frames: Frames) -> Iterator[_Msg]:
-        """Work out the log; then the messages to feed the session, one per event, in order
-        (each must be fed before the next is asked for)."""
+    def prepare(self, frames: Frames) -> list[int]:
+        """Work out the log; the rows of `frames` to feed, in order: one per event (each
+        preceded by `at(row)`; other frames may be fed too, they change nothing); then
+        `finish`."""
         p = self.pipeline
         counters = p._counters
         j1939 = np.flatnonzero(frames.kind == KIND_J1939)
@@ -201,7 +228,7 @@ class BulkPipeline:
         _add(counters, "frames", n)
         self._frames = frames
         self._t = t
-        jumps, gaps, cummax, last = self._time(t)
+        jumps, gaps, cummax, last = time_breaks(t, self.config.gap_s)
         self._jumps = jumps
         _add(counters, "time_jump", len(jumps))
         _add(counters, "gap", len(gaps))
@@ -219,12 +246,16 @@ class BulkPipeline:
         events = sorted(boundaries | set(ticks) | self._tp | set(observe))
         self._events = events
         ev = np.array(events, dtype=np.int64)
-        self._seg = np.searchsorted(np.array(jumps, dtype=np.int64), ev, side="right").tolist()
-        self._before = [np.searchsorted(h.idx, ev, side="left").tolist() for h in self.histories]
-        self._after = [np.searchsorted(h.idx, ev, side="right").tolist() for h in self.histories]
-        by_signal = {id(h.signal): k for k, h in enumerate(self.histories)}
-        sig = p._signals.by_name
-        self._engine = by_signal.get(id(sig["engine_speed_rpm"]))
+        self._seg = np.searchsorted(np.array(jumps, dtype=np.int64), ev, side="right")
+        self._ev = ev
+        # each signal's state before each event's frame (what ticks and EC1 see)
+        self._before = [
+            (h.signal, h.states(np.searchsorted(h.idx, ev, side="left"), self._seg))
+            for h in self.histories
+        ]
+        self._after: dict[str, list[tuple[float, float, float, int]]] = {}
+        engine = p._signals.by_name["engine_speed_rpm"]
+        self._engine = next((b for b in self._before if b[0] is engine), None)
         # valid_from as it stood at each tick: empty until the signal's first valid value
         self._valid_from = sorted(
             ((h.first_valid, k) for k, h in enumerate(self.histories) if h.first_valid is not None),
@@ -233,49 +264,25 @@ class BulkPipeline:
         self._final_from = [set(h.signal.valid_from) for h in self.histories]
         for h in self.histories:
             h.signal.valid_from.clear()
-        for k, i in enumerate(events):
-            self._cursor = k
-            yield _Msg(
-                float(t[i]), int(can_id[i]), frames.payload(int(rows[i])) if i in self._tp else b""
-            )
-        for h, final in zip(self.histories, self._final_from, strict=True):
-            h.load(len(h.idx), len(jumps))
-            h.signal.valid_from.update(final)
-        p._last_t_s = last
+        self._last = last
+        self.tp_rows = set(rows[tp].tolist())  # the frames whose payload `feed` reads
+        event_rows = rows[ev].tolist()
+        self._event_of = {row: k for k, row in enumerate(event_rows)}
+        return event_rows
 
-    def _time(self, t: np.ndarray) -> tuple[list[int], list[int], np.ndarray, float | None]:
-        """Backward jumps and gaps (frame positions), the running maximum of time since the
-        last jump, and the latest time at the end (the pipeline's `_last_t_s`)."""
-        n = len(t)
-        jumps: list[int] = []
-        gaps: list[int] = []
-        cummax = np.empty(n)
-        last: float | None = None
-        gap_s = self.config.gap_s
-        pos = 0
-        while pos < n:
-            end = min(n, pos + CHUNK)
-            part = t[pos:end]
-            m = np.maximum.accumulate(part)
-            if last is not None:
-                m = np.maximum(m, last)
-            prev = np.concatenate(([math.nan if last is None else last], m[:-1]))
-            with np.errstate(invalid="ignore"):
-                jump = np.flatnonzero(part < prev - BACKWARD_TOLERANCE_S)
-                gap = part - prev > gap_s
-            if len(jump):
-                j = int(jump[0])
-                gaps.extend((np.flatnonzero(gap[:j]) + pos).tolist())
-                cummax[pos : pos + j] = m[:j]
-                jumps.append(pos + j)
-                cummax[pos + j] = last = float(t[pos + j])
-                pos += j + 1
-            else:
-                gaps.extend((np.flatnonzero(gap) + pos).tolist())
-                cummax[pos:end] = m
-                last = float(m[-1])
-                pos = end
-        return jumps, gaps, cummax, last
+    def at(self, row: int) -> None:
+        """The next frame fed is this row of the log."""
+        self._cursor = self._event_of.get(row, -1)
+
+    def finish(self) -> None:
+        """After the last event: the pipeline holds what it would after the whole log."""
+        p = self.pipeline
+        last_seg = np.array([len(self._jumps)])
+        for h, final in zip(self.histories, self._final_from, strict=True):
+            state = h.states(np.array([len(h.idx)]), last_seg)[0]
+            h.signal.value, h.signal.t_valid, h.signal.t_missing, h.signal.sa = state
+            h.signal.valid_from.update(final)
+        p._last_t_s = self._last
 
     def _grid(
         self, t: np.ndarray, cummax: np.ndarray, starts: list[int]
@@ -360,10 +367,10 @@ class BulkPipeline:
         signals = self.pipeline._signals
         s = signals.by_name[name]
         limit = signals.stale_s[name]
-        h = History(s, idx=o.idx, seg=o.seg.tolist())
+        h = History(s, idx=o.idx, seg=o.seg)
         seg = 0
         for i, t, sa, v, k in zip(
-            o.idx.tolist(), o.t.tolist(), o.sa.tolist(), o.v.tolist(), h.seg, strict=True
+            o.idx.tolist(), o.t.tolist(), o.sa.tolist(), o.v.tolist(), o.seg.tolist(), strict=True
         ):
             if k != seg:
                 s.forget()
@@ -381,11 +388,11 @@ class BulkPipeline:
         signals = self.pipeline._signals
         by_name = signals.by_name
         seg_list = o.seg.tolist()
-        touched = [History(by_name["speed_mps"], idx=o.idx, seg=seg_list)]
+        touched = [History(by_name["speed_mps"], idx=o.idx, seg=o.seg)]
         if signals.derived is not None:
-            touched.append(History(by_name["accel_mps2"], idx=o.idx, seg=seg_list))
+            touched.append(History(by_name["accel_mps2"], idx=o.idx, seg=o.seg))
         if signals.wheel_slope is not None:
-            touched.append(History(signals.wheel_slope, False, o.idx, seg_list))
+            touched.append(History(signals.wheel_slope, False, o.idx, o.seg))
         speed = touched[0]
         seg = 0
         offer = signals.offer
@@ -404,14 +411,11 @@ class BulkPipeline:
         self.histories.extend(touched)
 
     # -- what the session calls
-    def _load_all(self, k: int, positions: list[list[int]]) -> None:
-        seg = self._seg[k]
-        for h, pos in zip(self.histories, positions, strict=True):
-            h.load(pos[k], seg)
-
     def feed(self, t_s: float, can_id: int, data: bytes) -> list[Window]:
         """The current event's frame: ends, ticks (the gate and windows) and BAM."""
         k = self._cursor
+        if k < 0:  # not an event: nothing happens at this frame
+            return []
         i = self._events[k]
         p = self.pipeline
         if i in self._boundaries:
@@ -423,24 +427,28 @@ class BulkPipeline:
         out: list[Window] = []
         ticks = self._tick_list.get(i)
         if ticks is not None:
-            self._load_all(k, self._before)
+            for sig, states in self._before:
+                sig.value, sig.t_valid, sig.t_missing, sig.sa = states[k]
             for tick in ticks:
                 window = p._sample(tick)
                 if window is not None:
                     out.append(window)
         if i in self._tp:
             if self._engine is not None:
-                self.histories[self._engine].load(self._before[self._engine][k], self._seg[k])
+                sig, states = self._engine
+                sig.value, sig.t_valid, sig.t_missing, sig.sa = states[k]
             p._apply(t_s, can_id, data)
         return out
 
     def latest(self, name: str, t_s: float) -> float | None:
         """A signal's held value after the current event's frame, if fresh at t_s."""
-        k = self._cursor
         sig = self.pipeline._signals.by_name[name]
-        for n, h in enumerate(self.histories):
-            if h.signal is sig:
-                h.load(self._after[n][k], self._seg[k])
+        after = self._after.get(name)
+        if after is None:
+            h = next((h for h in self.histories if h.signal is sig), History(sig))
+            pos = np.searchsorted(h.idx, self._ev, side="right")
+            after = self._after[name] = h.states(pos, self._seg)
+        sig.value, sig.t_valid, sig.t_missing, sig.sa = after[self._cursor]
         return self.pipeline.latest(name, t_s)
 
     def new_load(self) -> None:

@@ -16,10 +16,39 @@ import can
 import numpy as np
 
 from vlsd.aggregate import Published
-from vlsd.bulk.frames import KIND_ERROR, KIND_OTHER, Frames, read_frames
-from vlsd.bulk.pipeline import BulkPipeline
+from vlsd.bulk.frames import KIND_ERROR, KIND_J1939, KIND_OTHER, Frames, read_frames
+from vlsd.bulk.pipeline import BulkPipeline, time_breaks
+from vlsd.pipeline.core import MAX_TIMESTAMP_S
 from vlsd.replay import Replay, summarise
-from vlsd.session import Session, WindowEstimate
+from vlsd.session import POWER_CYCLE_GAP_S, PowerCycles, Session, WindowEstimate
+
+
+class _Msg:
+    """What `Session.feed` reads of a message, for the frames the bulk run feeds it."""
+
+    __slots__ = ("timestamp", "arbitration_id", "data", "is_error_frame", "is_extended_id")
+    is_remote_frame = False
+
+    def __init__(self, timestamp: float, can_id: int, data: bytes, kind: int) -> None:
+        self.timestamp = timestamp
+        self.arbitration_id = can_id
+        self.data = data
+        self.is_error_frame = kind == KIND_ERROR
+        self.is_extended_id = kind == KIND_J1939
+
+
+class _Cycles(PowerCycles):
+    """The power cycles of a whole log, found beforehand: `new` answers for the row fed."""
+
+    def __init__(self, rows: set[int]) -> None:
+        super().__init__()
+        self.rows = rows
+        self.row = -1
+
+    def new(self, t_s: float) -> bool:
+        cycle = self.row in self.rows
+        self.count += cycle
+        return cycle
 
 
 class BulkSession(Session):
@@ -27,16 +56,29 @@ class BulkSession(Session):
 
     def feed_frames(self, frames: Frames) -> Iterator[tuple[WindowEstimate, Published]]:
         """Every window of the log with its estimate and what was published after it, in order
-        (what `feed` gives message by message)."""
+        (what `feed` gives message by message): only the frames where something happens are
+        fed, the others counted."""
         bulk = BulkPipeline(self.config)
         self._pipeline = cast(Any, bulk)
-        fed = 0
-        for msg in bulk.load(frames):
-            fed += 1
-            yield from self.feed(cast(can.Message, msg))
-        self._messages += len(frames) - fed
+        events = bulk.prepare(frames)
+        t = frames.t
+        usable = np.flatnonzero((t >= 0.0) & (t <= MAX_TIMESTAMP_S))
+        jumps, gaps, _, _ = time_breaks(t[usable], POWER_CYCLE_GAP_S, at_least=True)
+        cycles = _Cycles(set(usable[jumps + gaps].tolist()))
+        self._power_cycles = cycles
+        rows = sorted(cycles.rows.union(events))
+        kinds = frames.kind[rows].tolist()
+        ids = frames.can_id[rows].tolist()
+        tp = bulk.tp_rows
+        for row, kind, can_id, t_s in zip(rows, kinds, ids, t[rows].tolist(), strict=True):
+            bulk.at(row)
+            cycles.row = row
+            data = frames.payload(row) if row in tp else b""
+            yield from self.feed(cast(can.Message, _Msg(t_s, can_id, data, kind)))
+        bulk.finish()
+        self._messages += len(frames) - len(rows)
         for key, kind in (("error_frames", KIND_ERROR), ("not_j1939", KIND_OTHER)):
-            n = int(np.count_nonzero(frames.kind == kind))
+            n = int(np.count_nonzero(frames.kind == kind)) - kinds.count(kind)
             if n:
                 self._not_fed[key] += n
 

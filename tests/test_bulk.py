@@ -1,0 +1,279 @@
+"""The bulk path (vlsd.bulk) against the streaming one on the same logs: the same frames read,
+the same values decoded, the same windows, counts, estimates and summary."""
+
+from __future__ import annotations
+
+import dataclasses
+import random
+from collections import Counter
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from sim_drives import Frame, pulls
+from support import REAL_LOGS_DIR
+
+from vlsd import models
+from vlsd.bulk.frames import KIND_J1939, decode, read_frames
+from vlsd.bulk.pipeline import BulkPipeline
+from vlsd.bulk.replay import BulkSession, replay_bulk
+from vlsd.j1939.codec import Codec
+from vlsd.logs import read_log
+from vlsd.model.file import read_metadata
+from vlsd.pipeline import Pipeline, PipelineConfig
+from vlsd.pipeline.windows import Window
+from vlsd.replay import run_replay
+from vlsd.session import Session
+from vlsd.sim.drivers import Manoeuvre
+from vlsd.sim.ecu import SensorConfig
+from vlsd.sim.output import write_log
+from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+
+REAL = sorted(REAL_LOGS_DIR.glob("*.log")) + sorted(REAL_LOGS_DIR.glob("*.MF4"))
+
+
+def model_config(**overrides: object) -> PipelineConfig:
+    return PipelineConfig.for_model(read_metadata(models.shipped()), **overrides)
+
+
+def drive(quirks: tuple[str, ...] = (), gearbox: str = "manual", seed: int = 3) -> list[Frame]:
+    """A 62 km/h drive with a pedal step, long enough for windows."""
+    sensors = SensorConfig(gearbox=gearbox, quirks=quirks)
+    spec = RunSpec(mass_kg=12000.0, seed=seed, sensors=sensors, background=True)
+    return list(ManoeuvreRun(spec, Manoeuvre(66.0, 0.3, 0.8, 1.0, 40.0)).frames())
+
+
+def troubled(frames: list[Frame], seed: int = 1) -> list[Frame]:
+    """The same drive with what real logs carry: a backward time jump, frames reordered within
+    the tolerance, a quiet gap, a second sender of valid speed and engine speed that takes over
+    when the first goes quiet, short and "not available" frames."""
+    rng = random.Random(seed)
+    codec = Codec.default()
+    ccvs1, eec1 = codec.group("CCVS1").pgn, codec.group("EEC1").pgn
+    out: list[Frame] = []
+    n = len(frames)
+    for k, (t, can_id, data) in enumerate(frames):
+        pgn = (can_id >> 8) & 0x3FFFF
+        if n // 5 < k < n // 5 + 400 and pgn in (ccvs1, eec1):
+            out.append((t + 0.002, (can_id & ~0xFF) | 0x42, data))  # a second sender
+            if k % 3:
+                continue  # ...while the first one falls silent now and then
+        if k % 97 == 0 and pgn == eec1:
+            data = data[:5]  # short frame
+        if k % 89 == 0 and pgn == ccvs1:
+            data = b"\xff" * 8  # every field "not available"
+        out.append((t, can_id, data))
+    for k in range(100, len(out) - 1, 311):  # swapped neighbours, a few ms apart
+        out[k], out[k + 1] = out[k + 1], out[k]
+    cut = 2 * len(out) // 5
+    out = (
+        out[:cut]
+        + [(t - 30.0, i, d) for t, i, d in out[cut : 3 * len(out) // 5]]
+        + [(t + 65.0, i, d) for t, i, d in out[3 * len(out) // 5 :]]
+    )
+    out.insert(len(out) // 2, (-1.0, out[0][1], out[0][2]))  # a negative timestamp
+    rng.shuffle(out[10:14])
+    return out
+
+
+def messages(frames: list[Frame]) -> list[can.Message]:
+    """The frames as messages, with an error frame, an 11-bit and a remote frame among them."""
+    msgs = [can.Message(timestamp=t, arbitration_id=i, data=d) for t, i, d in frames]
+    t0 = frames[0][0]
+    msgs.insert(3, can.Message(timestamp=t0, arbitration_id=0x123, is_extended_id=False))
+    msgs.insert(5, can.Message(timestamp=t0, arbitration_id=0x1, is_error_frame=True))
+    msgs.insert(7, can.Message(timestamp=t0, arbitration_id=0x18EA00FE, is_remote_frame=True))
+    return msgs
+
+
+def candump_line(m: can.Message) -> str:
+    """candump -L, written here: python-can's writer clamps times before the first frame."""
+    if m.is_error_frame:
+        return f"({m.timestamp:f}) can0 {m.arbitration_id | 0x20000000:08X}#0000000000000000\n"
+    can_id = f"{m.arbitration_id:08X}" if m.is_extended_id else f"{m.arbitration_id:03X}"
+    payload = "R" if m.is_remote_frame else bytes(m.data).hex().upper()
+    return f"({m.timestamp:f}) can0 {can_id}#{payload} R\n"
+
+
+def save(path: Path, msgs: list[can.Message]) -> Path:
+    if path.suffix == ".log":
+        path.write_text("".join(candump_line(m) for m in msgs))
+        return path
+    with can.Logger(str(path)) as logger:
+        for m in msgs:
+            logger.on_message_received(m)
+    return path
+
+
+def stream_windows(path: Path, config: PipelineConfig) -> tuple[list[Window], Pipeline]:
+    p = Pipeline(config)
+    out: list[Window] = []
+    for m in read_log(path):
+        if m.is_extended_id and not m.is_error_frame and not m.is_remote_frame:
+            out += p.feed(m.timestamp, m.arbitration_id, bytes(m.data))
+    return out, p
+
+
+def bulk_windows(path: Path, config: PipelineConfig) -> tuple[list[Window], BulkPipeline]:
+    frames, _ = read_frames(path)
+    b = BulkPipeline(config)
+    out: list[Window] = []
+    for row in b.prepare(frames):
+        b.at(row)
+        out += b.feed(float(frames.t[row]), int(frames.can_id[row]), frames.payload(row))
+    b.finish()
+    return out, b
+
+
+def assert_same_windows(a: list[Window], b: list[Window]) -> None:
+    assert len(a) == len(b)
+    for wa, wb in zip(a, b, strict=True):
+        assert (wa.t_start_s, wa.t_end_s, wa.flags) == (wb.t_start_s, wb.t_end_s, wb.flags)
+        np.testing.assert_allclose(wb.x, wa.x, rtol=0, atol=1e-9)
+        if wa.aux is not None or wb.aux is not None:  # type: ignore[attr-defined]
+            np.testing.assert_allclose(wb.aux, wa.aux, rtol=0, atol=1e-9)  # type: ignore[attr-defined]
+
+
+def assert_same_replay(path: Path, config: PipelineConfig) -> int:
+    """Replay and bulk replay of one log agree window by window and in the summary; the number
+    of windows."""
+    shipped = models.shipped()
+    a = run_replay(path, Session.from_path(shipped, config))
+    b = replay_bulk(path, BulkSession.from_path(shipped, config))
+    assert b.windows == a.windows
+    assert b.summary == a.summary
+    return len(a.windows)
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    folder = tmp_path_factory.mktemp("bulk")
+    plain = drive()
+    quirky = drive(("cab_ccvs1", "two_eec2", "ccvs1_priority3"), "automated", seed=4)
+    out = {
+        "plain": folder / "plain.log",
+        "quirks": folder / "quirks.log",
+        "troubled": save(folder / "troubled.log", messages(troubled(plain))),
+        "pulls": folder / "pulls.log",
+    }
+    write_log(out["plain"], plain)
+    write_log(out["quirks"], quirky)
+    write_log(out["pulls"], list(pulls(9000.0, SensorConfig())))
+    return out
+
+
+def test_candump_lines_read_as_the_line_parser_reads_them(tmp_path: Path) -> None:
+    text = (
+        "(1700000000.000100) can0 18FEF100#0011223344556677 R\n"
+        "(1700000000.000200) can0 18FEF100#00112233\r\n"
+        "\n"
+        "  (1700000000.000300) can0 0CF00400#FF00FF00FF00FF00\n"
+        "(1700000000.000400) can1 123#DEADBEEF T\n"
+        "(1700000000.000500) can0 18EA00FE#R\n"
+        "(1700000000.000600) can0 20000080#0000000000000000\n"
+        "(1700000000.000700) can0 18FEF100##1001122334455667788\n"
+        "(1700000000.0008) can0  18FEF100#0011\n"
+        "(1700000000.000900) can\u00a00 18FEF100#0011\n"
+        "(1700000000.001000) can0 18FEF100#001\n"
+        "(-1.5) can0 18FEF100#00\n"
+        "(99999999999.0) can0 18FEF100#00\n"
+        "(1e9) can0 18FEF100#0011\n"
+        "(1700000000.001100) can0 18FEF100#XX11\n"
+        "garbage\n"
+        "(1700000000.001200) can0 18FEF100#\n"
+        "(1700000000.001300) can0 1FFFFFFF#0102030405060708"
+    )
+    path = tmp_path / "odd.log"
+    path.write_bytes(text.encode())
+    counts_stream: Counter[str] = Counter()
+    want = list(read_log(path, counts_stream))
+    counts: Counter[str] = Counter()
+    frames, fmt = read_frames(path, counts)
+    assert fmt == "candump-l" and counts == counts_stream and counts["bad_lines"] >= 3
+    assert len(frames) == len(want)
+    for k, m in enumerate(want):
+        assert frames.t[k] == m.timestamp and frames.can_id[k] == m.arbitration_id
+        assert frames.payload(k) == bytes(m.data)
+        j1939 = m.is_extended_id and not m.is_error_frame and not m.is_remote_frame
+        assert (frames.kind[k] == KIND_J1939) == j1939
+
+
+def test_decode_equals_the_codec_on_random_payloads() -> None:
+    codec = Codec.default()
+    rng = np.random.default_rng(5)
+    data = rng.integers(0, 256, size=(500, 8), dtype=np.uint8)
+    data[::7] = 0xFF  # all "not available"
+    groups = [g for g in codec.groups.values() if g.length <= 8]
+    assert {"EEC1", "EEC2", "CCVS1", "ETC1", "ETC2", "VDC2", "ACCS"} <= {g.name for g in groups}
+    for group in groups:
+        got = decode(group, data)
+        for k in range(len(data)):
+            want = codec.decode_payload(group, data[k].tobytes())
+            for feature, value in want.items():
+                v = got[feature][k]
+                assert (value is None and np.isnan(v)) or v == value, (group.name, feature)
+
+
+@pytest.mark.parametrize("name", ["plain", "quirks", "troubled", "pulls"])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},
+        {"accel_source": "vdc2", "gearbox": "auto"},
+        {"accel_source": "accs", "sources": {"CCVS1": 0x00, "pedal_pct": 0x00}},
+        {"flag_only": ("braking",), "gap_s": 0.5},
+    ],
+    ids=["default", "vdc2-auto", "accs-sources", "flag-gap"],
+)
+def test_windows_and_counts_equal_the_streaming_pipeline(
+    logs: dict[str, Path], name: str, overrides: dict[str, object]
+) -> None:
+    config = dataclasses.replace(PipelineConfig(reference_torque_nm=None), **overrides)
+    want, stream = stream_windows(logs[name], config)
+    got, bulk = bulk_windows(logs[name], config)
+    assert_same_windows(want, got)
+    assert bulk.stats() == stream.stats()
+    if name != "troubled" and not overrides:
+        assert want, "a drive that gives no window tests little"
+
+
+def test_troubled_log_takes_every_branch(logs: dict[str, Path]) -> None:
+    """The perturbed log exercises what it is meant to (else the equality above says little)."""
+    _, stream = stream_windows(logs["troubled"], PipelineConfig())
+    events = stream.stats().events
+    for key in ("time_jump", "gap", "bad_timestamp", "short_frame", "other_sender"):
+        assert events[key] > 0, key
+    session = Session.from_path(models.shipped(), model_config(reference_torque_nm=None))
+    summary = run_replay(logs["troubled"], session).summary
+    assert summary is not None and summary["events"]["power_cycles"] == 2
+    assert summary["events"]["error_frames"] == summary["events"]["not_j1939"] - 1 == 1
+
+
+@pytest.mark.parametrize("name", ["plain", "quirks", "troubled", "pulls"])
+def test_replay_equals_streaming_replay(logs: dict[str, Path], name: str) -> None:
+    windows = assert_same_replay(logs[name], model_config(reference_torque_nm=None))
+    assert windows > 0 or name == "troubled"
+
+
+def test_binary_and_compressed_logs_through_the_reader(
+    logs: dict[str, Path], tmp_path: Path
+) -> None:
+    msgs = list(read_log(logs["quirks"]))
+    for suffix in (".blf", ".asc", ".log.gz"):
+        path = save(tmp_path / f"quirks{suffix}", msgs)
+        assert assert_same_replay(path, model_config(reference_torque_nm=None)) > 0
+
+
+@pytest.mark.skipif(not REAL, reason="no real captures beside the checkout")
+@pytest.mark.parametrize("path", REAL, ids=[p.name for p in REAL])
+def test_real_captures(path: Path) -> None:
+    if path.suffix == ".MF4":
+        pytest.importorskip("asammdf")
+    assert_same_replay(path, model_config(reference_torque_nm=None))
+    for overrides in ({}, {"reference_torque_nm": 2000.0, "accel_source": "vdc2"}):
+        config = dataclasses.replace(PipelineConfig(), **overrides)
+        want, stream = stream_windows(path, config)
+        got, bulk = bulk_windows(path, config)
+        assert_same_windows(want, got)
+        assert bulk.stats() == stream.stats()
