@@ -5,6 +5,7 @@ and the network picked on the held-out cycles."""
 from __future__ import annotations
 
 import json
+import sys
 from functools import partial
 from pathlib import Path
 
@@ -117,3 +118,15 @@ def test_a_bad_sweep_is_refused_in_one_line(
         code = int(exc.code or 0)
     err = capsys.readouterr().err
     assert code != 0 and message in err and "Traceback" not in err
+
+
+def test_without_ray_a_sweep_on_workers_is_refused_before_any_work(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
+    monkeypatch.setenv("VLSD_CACHE", str(tmp_path / "cache"))
+    argv = ["train", "--range-t", "1", "--stride", "110", "--epochs", "1", "--no-progress"]
+    argv += ["--seeds", "0,1", "--workers", "2", "-o", str(tmp_path / "m.npz")]
+    assert main(argv) != 0
+    assert "pip install 'vlsd[fleet]'" in capsys.readouterr().err
+    assert not (tmp_path / "cache").exists()  # nothing simulated

@@ -73,9 +73,9 @@ def add_sweep_options(p: argparse.ArgumentParser) -> None:
         "--engine",
         choices=("pool", "ray"),
         default=None,
-        help="pool: simulate in --workers processes here; ray: simulate and train "
-        "as Ray tasks, local on --workers CPUs or on the cluster at --address "
-        "(default: ray for a sweep, pool otherwise)",
+        help="pool: simulate in --workers processes here; ray: simulate (and train a "
+        "sweep's networks) as Ray tasks, local on --workers CPUs or on the cluster at "
+        "--address (default: ray for a sweep, pool otherwise)",
     )
     g.add_argument("--address", default=None, help="join the Ray cluster there (implies ray)")
     g.add_argument(
