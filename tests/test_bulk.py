@@ -18,6 +18,10 @@ from vlsd import models
 from vlsd.bulk.frames import KIND_J1939, decode, read_frames
 from vlsd.bulk.pipeline import BulkPipeline
 from vlsd.bulk.replay import BulkSession, replay_bulk
+from vlsd.bulk.trips import bulk_log_trips
+from vlsd.cli import main as vlsd
+from vlsd.fleet.simulate import simulate_fleet
+from vlsd.fleet.trips import FleetJob, log_trips
 from vlsd.j1939.codec import Codec
 from vlsd.logs import read_log
 from vlsd.model.file import read_metadata
@@ -277,3 +281,37 @@ def test_real_captures(path: Path) -> None:
         got, bulk = bulk_windows(path, config)
         assert_same_windows(want, got)
         assert bulk.stats() == stream.stats()
+
+
+@pytest.fixture(scope="module")
+def fleet_day(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One simulated truck's day: trips split by loading stops and power cycles."""
+    folder = tmp_path_factory.mktemp("bulk-fleet")
+    simulate_fleet(folder, trucks=1, days=1, seed=3)
+    return next(folder.glob("*.log"))
+
+
+def test_fleet_trips_equal_the_streaming_task(
+    logs: dict[str, Path], fleet_day: Path, tmp_path: Path
+) -> None:
+    job = FleetJob(str(models.shipped()), model_config(reference_torque_nm=None))
+    paths = [fleet_day, logs["troubled"], logs["pulls"], *REAL, tmp_path / "missing.log"]
+    for path in paths:
+        want = log_trips(str(path), job)
+        assert bulk_log_trips(str(path), job) == want, path.name
+    trips = log_trips(str(fleet_day), job)
+    assert {t["ended_by"] for t in trips} >= {"loading stop", "end of log"}
+    assert trips[-1]["mass_kg"] is not None
+
+
+def test_fleet_replay_reader_option(logs: dict[str, Path], tmp_path: Path) -> None:
+    pytest.importorskip("pyarrow")
+    import pyarrow.parquet as pq
+
+    tables = {}
+    for reader in ("bulk", "stream"):
+        out = tmp_path / f"{reader}.parquet"
+        args = [str(logs["pulls"]), str(logs["troubled"]), "-o", str(out), "--no-progress"]
+        assert vlsd(["fleet", "replay", *args, "--reader", reader]) == 0
+        tables[reader] = pq.read_table(out).to_pylist()
+    assert tables["bulk"] == tables["stream"] and len(tables["bulk"]) >= 2

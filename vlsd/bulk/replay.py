@@ -8,7 +8,7 @@ happens, and counts the others as if it had seen them.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any, cast
 
@@ -54,10 +54,16 @@ class _Cycles(PowerCycles):
 class BulkSession(Session):
     """A session fed a whole log at once (`feed_frames`), once."""
 
-    def feed_frames(self, frames: Frames) -> Iterator[tuple[WindowEstimate, Published]]:
+    def feed_frames(
+        self,
+        frames: Frames,
+        before: Callable[[int], None] | None = None,
+        before_rows: Iterable[int] = (),
+    ) -> Iterator[tuple[WindowEstimate, Published]]:
         """Every window of the log with its estimate and what was published after it, in order
         (what `feed` gives message by message): only the frames where something happens are
-        fed, the others counted."""
+        fed, the others counted. `before(row)` is called just before each of `before_rows` would
+        be fed (with the session as it then stands)."""
         bulk = BulkPipeline(self.config)
         self._pipeline = cast(Any, bulk)
         events = bulk.prepare(frames)
@@ -66,11 +72,14 @@ class BulkSession(Session):
         jumps, gaps, _, _ = time_breaks(t[usable], POWER_CYCLE_GAP_S, at_least=True)
         cycles = _Cycles(set(usable[jumps + gaps].tolist()))
         self._power_cycles = cycles
-        rows = sorted(cycles.rows.union(events))
+        hooked = set(before_rows)
+        rows = sorted(cycles.rows.union(events, hooked))
         kinds = frames.kind[rows].tolist()
         ids = frames.can_id[rows].tolist()
         tp = bulk.tp_rows
         for row, kind, can_id, t_s in zip(rows, kinds, ids, t[rows].tolist(), strict=True):
+            if before is not None and row in hooked:
+                before(row)
             bulk.at(row)
             cycles.row = row
             data = frames.payload(row) if row in tp else b""
@@ -81,6 +90,10 @@ class BulkSession(Session):
             n = int(np.count_nonzero(frames.kind == kind)) - kinds.count(kind)
             if n:
                 self._not_fed[key] += n
+
+    def loading_stops(self) -> int:
+        """The loading stops recognised so far (`stats().loading_stops`, without the rest)."""
+        return self._aggregator.loading_stops
 
 
 def replay_bulk(path: str | Path, session: BulkSession) -> Replay:

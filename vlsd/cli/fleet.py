@@ -53,6 +53,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     )
     r.add_argument("--plots", metavar="DIR", help="a PNG per truck (mass per trip over time)")
     r.add_argument("--model", help="model file (default: the packaged one)")
+    r.add_argument(
+        "--reader",
+        choices=("bulk", "stream"),
+        default="bulk",
+        help="bulk: each log read and decoded whole, as arrays (the same rows, faster); stream: "
+        "frame by frame, as vlsd replay (default: bulk)",
+    )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_do_replay)
 
@@ -78,6 +85,17 @@ def _job(model: str | None) -> Any:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     return FleetJob(path, config)
+
+
+def _task(reader: str) -> Any:
+    """The per-log task of the reader chosen."""
+    if reader == "bulk":
+        from vlsd.bulk.trips import bulk_log_trips
+
+        return bulk_log_trips
+    from vlsd.fleet.trips import log_trips
+
+    return log_trips
 
 
 def _require_pyarrow() -> None:
@@ -125,7 +143,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     enabled = False if args.no_progress else None
     try:
         with Progress(len(todo), "fleet replay", enabled=enabled) as bar:
-            for log, trips in run_batch(todo, job, args.workers, args.address):
+            for log, trips in run_batch(todo, job, args.workers, args.address, _task(args.reader)):
                 new[log] = [
                     complete_row(t, log, digests[log], masses, args.max_laden_kg) for t in trips
                 ]

@@ -19,8 +19,8 @@ J1939-81), else by the VIN (PGN 65260, SPN 237: ASCII ended by "*", J1939-71) br
 BAM, else by the file name.
 
 The task never raises: a log that cannot be read is one row with status "failed" and the error's
-one line. A faster reader (bulk decoding) fits in as another function of the same signature as
-`log_trips`.
+one line. The bulk path's task, `vlsd.bulk.trips.bulk_log_trips`, has the same signature and
+gives the same rows (it builds them with `watch_rows` too).
 """
 
 from __future__ import annotations
@@ -247,22 +247,26 @@ def log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
         for estimate, published in replay_log(report, session, watch.through):
             watch.add_window(estimate.t_end_s, estimate.reason is None, published)
         watch.close("end of log")
-        end = session.stats()
-        trips = _merge_standstills(watch.trips or [watch.trip])
-        truck, source = watch.truck(path)
-        rows = []
-        for k, trip in enumerate(trips, start=1):
-            # The counts when the trip ended: those the next one began with (the last: the end).
-            after = trips[k].stats_at_start if k < len(trips) else end
-            published = after.published
-            if k < len(trips) and trip.last_published is not None:
-                published = trip.last_published  # before a loading stop cleared it
-            row = _row(trip, k, published, after, job)
-            rows.append({"truck": truck, "truck_source": source, **row})
-        return rows
+        return watch_rows(path, watch, session.stats(), job)
     except Exception as exc:  # a bad log is a row, never the end of the batch
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         return [failed_row(path, text)]
+
+
+def watch_rows(path: str, watch: _Watch, end: SessionStats, job: FleetJob) -> list[dict[str, Any]]:
+    """The rows of a log read to its end (`end`: the session's counts then)."""
+    trips = _merge_standstills(watch.trips or [watch.trip])
+    truck, source = watch.truck(path)
+    rows = []
+    for k, trip in enumerate(trips, start=1):
+        # The counts when the trip ended: those the next one began with (the last: the end).
+        after = trips[k].stats_at_start if k < len(trips) else end
+        published = after.published
+        if k < len(trips) and trip.last_published is not None:
+            published = trip.last_published  # before a loading stop cleared it
+        row = _row(trip, k, published, after, job)
+        rows.append({"truck": truck, "truck_source": source, **row})
+    return rows
 
 
 def _merge_standstills(trips: list[_Trip]) -> list[_Trip]:
@@ -291,4 +295,5 @@ __all__ = [
     "log_trips",
     "name_label",
     "vin_of",
+    "watch_rows",
 ]
