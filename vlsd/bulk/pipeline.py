@@ -241,21 +241,31 @@ class BulkPipeline:
         ticks: dict[int, list[float]] = {}
         for i, tick in zip(tick_at.tolist(), tick_t.tolist(), strict=True):
             ticks.setdefault(i, []).append(tick)
-        self._tick_list = ticks
         self._tp = set(tp)
         events = sorted(boundaries | set(ticks) | self._tp | set(observe))
         self._events = events
         ev = np.array(events, dtype=np.int64)
-        self._seg = np.searchsorted(np.array(jumps, dtype=np.int64), ev, side="right")
+        jumps_arr = np.array(jumps, dtype=np.int64)
+        self._seg = np.searchsorted(jumps_arr, ev, side="right")
         self._ev = ev
-        # each signal's state before each event's frame (what ticks and EC1 see)
+        # each signal's state before each frame with ticks due (what the gate sees)
+        due = np.array(sorted(ticks), dtype=np.int64)
+        due_seg = np.searchsorted(jumps_arr, due, side="right")
+        self._ticks = {i: (k, ticks[i]) for k, i in enumerate(due.tolist())}
         self._before = [
-            (h.signal, h.states(np.searchsorted(h.idx, ev, side="left"), self._seg))
+            (h.signal, h.states(np.searchsorted(h.idx, due, side="left"), due_seg))
             for h in self.histories
         ]
-        self._after: dict[str, list[tuple[float, float, float, int]]] = {}
+        # the engine speed's source before each BAM frame (whose EC1 it may accept)
         engine = p._signals.by_name["engine_speed_rpm"]
-        self._engine = next((b for b in self._before if b[0] is engine), None)
+        self._engine: dict[int, tuple[float, float, float, int]] = {}
+        for h in self.histories:
+            if h.signal is engine and tp:
+                tp_arr = np.array(tp, dtype=np.int64)
+                tp_seg = np.searchsorted(jumps_arr, tp_arr, side="right")
+                states = h.states(np.searchsorted(h.idx, tp_arr, side="left"), tp_seg)
+                self._engine = dict(zip(tp, states, strict=True))
+        self._after: dict[str, list[tuple[float, float, float, int]]] = {}
         # valid_from as it stood at each tick: empty until the signal's first valid value
         self._valid_from = sorted(
             ((h.first_valid, k) for k, h in enumerate(self.histories) if h.first_valid is not None),
@@ -425,18 +435,20 @@ class BulkPipeline:
             _, h = pending.pop()
             self.histories[h].signal.valid_from.update(self._final_from[h])
         out: list[Window] = []
-        ticks = self._tick_list.get(i)
-        if ticks is not None:
+        due = self._ticks.get(i)
+        if due is not None:
+            j, ticks = due
             for sig, states in self._before:
-                sig.value, sig.t_valid, sig.t_missing, sig.sa = states[k]
+                sig.value, sig.t_valid, sig.t_missing, sig.sa = states[j]
             for tick in ticks:
                 window = p._sample(tick)
                 if window is not None:
                     out.append(window)
         if i in self._tp:
-            if self._engine is not None:
-                sig, states = self._engine
-                sig.value, sig.t_valid, sig.t_missing, sig.sa = states[k]
+            engine = self._engine.get(i)
+            if engine is not None:
+                sig = p._signals.by_name["engine_speed_rpm"]
+                sig.value, sig.t_valid, sig.t_missing, sig.sa = engine
             p._apply(t_s, can_id, data)
         return out
 

@@ -1,0 +1,169 @@
+"""Frames per second per core on candump -L: python-can's LogReader, vlsd's streaming replay and
+the bulk path (vlsd.bulk), in the same run on the same logs.
+
+    .venv/bin/python bench/bulk.py [--seconds 600] [--real PATH ...] [--repeat 3]
+        [--json out/bench-bulk.json]
+
+Logs: a simulated drive (the reference truck at 70 km/h with its background groups, `--seconds`
+of bus time, written as candump -L) and the real captures given (default: the 401 s CSS
+Electronics capture when it is there). Per log and path, the CPU time of this process
+(`time.process_time`, the median of `--repeat` runs):
+
+- python-can: `can.LogReader` over the file, nothing done with the messages;
+- vlsd reader: `vlsd.logs.read_log`, the streaming path's reader alone;
+- stream: `vlsd.replay.run_replay` with the shipped model (read, pipeline, model, aggregator);
+- bulk: `vlsd.bulk.replay.replay_bulk`, the same end to end, and its stages: reading into arrays
+  (`read_frames`), decoding and working out the signals (`BulkPipeline.prepare`, timed apart on
+  a fresh pipeline), the rest (the session at the events: gate, windows, model, aggregator);
+- model: the network's share of both (its windows times one `predict_one`), and both paths
+  without it.
+
+Each bulk run's windows and summary are checked equal to the streaming run's. The load average
+is recorded: other work on a shared machine slows caches, and so CPU time too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, cast
+
+import can
+import numpy as np
+
+from vlsd import models
+from vlsd.bulk.frames import read_frames
+from vlsd.bulk.pipeline import BulkPipeline
+from vlsd.bulk.replay import BulkSession, replay_bulk
+from vlsd.logs import read_log
+from vlsd.model import load_model
+from vlsd.model.file import read_metadata
+from vlsd.pipeline.config import PipelineConfig
+from vlsd.replay import Replay, run_replay
+from vlsd.session import Session
+from vlsd.sim.drivers import Manoeuvre
+from vlsd.sim.output import write_log
+from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+
+REAL_DEFAULT = (
+    Path(__file__).resolve().parents[2] / "shared/real-logs/css-j1939-stationary-401s.log"
+)
+
+
+def cpu(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
+    """Median CPU seconds of `fn` and its last result."""
+    times = []
+    out = None
+    for _ in range(repeat):
+        t0 = time.process_time()
+        out = fn()
+        times.append(time.process_time() - t0)
+    return statistics.median(times), out
+
+
+def python_can(path: Path) -> int:
+    with can.LogReader(str(path)) as reader:
+        return sum(1 for _ in reader)
+
+
+def vlsd_reader(path: Path) -> int:
+    return sum(1 for _ in read_log(path))
+
+
+def measure(path: Path, config: PipelineConfig, repeat: int) -> dict[str, Any]:
+    shipped = models.shipped()
+
+    def stream() -> Replay:
+        return run_replay(path, Session.from_path(shipped, config))
+
+    def bulk() -> Replay:
+        return replay_bulk(path, cast(BulkSession, BulkSession.from_path(shipped, config)))
+
+    def prepare() -> None:
+        BulkPipeline(config).prepare(frames)
+
+    frames, _ = read_frames(path, Counter())
+    n = len(frames)
+    row: dict[str, Any] = {"log": str(path), "frames": n}
+    cpu_s: dict[str, float] = {}
+    cpu_s["python_can"], counted = cpu(lambda: python_can(path), repeat)
+    assert counted == n, (counted, n)
+    cpu_s["vlsd_reader"], _ = cpu(lambda: vlsd_reader(path), repeat)
+    cpu_s["stream"], want = cpu(stream, repeat)
+    cpu_s["bulk"], got = cpu(bulk, repeat)
+    cpu_s["bulk_read"], _ = cpu(lambda: read_frames(path, Counter()), repeat)
+    cpu_s["bulk_prepare"], _ = cpu(prepare, repeat)
+    cpu_s["bulk_rest"] = max(cpu_s["bulk"] - cpu_s["bulk_read"] - cpu_s["bulk_prepare"], 0.0)
+    # the network's share, the same on both paths: its windows times one inference
+    model = load_model(str(shipped))
+    window = np.zeros((model.window_len, model.n_features))
+    per_window, _ = cpu(lambda: [model.predict_one(window) for _ in range(20)], repeat)
+    cpu_s["model"] = per_window / 20 * len(want.windows)
+    for path_name in ("stream", "bulk"):
+        cpu_s[f"{path_name}_without_model"] = cpu_s[path_name] - cpu_s["model"]
+    assert got.windows == want.windows and got.summary == want.summary, "bulk != stream"
+    row["cpu_s"] = {k: round(v, 4) for k, v in cpu_s.items()}
+    row["frames_per_cpu_s"] = {k: round(n / v) if v > 0 else None for k, v in cpu_s.items()}
+    row["frames_per_cpu_s"]["model"] = None  # not a path: a share of both
+    row["windows"] = len(want.windows)
+    row["mass_kg"] = want.summary["mass_kg"] if want.summary else None
+    row["bulk_over_python_can"] = round(cpu_s["python_can"] / cpu_s["bulk"], 2)
+    row["bulk_over_stream"] = round(cpu_s["stream"] / cpu_s["bulk"], 2)
+    return row
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=600.0, help="simulated bus time")
+    parser.add_argument("--real", nargs="*", type=Path, help="real candump -L captures")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per path (median)")
+    parser.add_argument("--json", default="out/bench-bulk.json")
+    args = parser.parse_args()
+    config = PipelineConfig.for_model(read_metadata(models.shipped()), reference_torque_nm=None)
+    real = args.real if args.real is not None else [p for p in [REAL_DEFAULT] if p.is_file()]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        sim = Path(tmp) / "sim.log"
+        spec = RunSpec(mass_kg=12000.0, seed=1, background=True)
+        write_log(
+            sim, list(ManoeuvreRun(spec, Manoeuvre(70.0, 0.5, 0.9, 1.0, args.seconds)).frames())
+        )
+        for path in [sim, *real]:
+            row = measure(path, config, args.repeat)
+            row["log"] = "simulated" if path == sim else str(path)
+            rows.append(row)
+            rate = row["frames_per_cpu_s"]
+            print(
+                f"{Path(row['log']).name}: {row['frames']:,} frames, frames/s per core: "
+                f"python-can {rate['python_can']:,}, vlsd reader {rate['vlsd_reader']:,}, "
+                f"stream {rate['stream']:,}, bulk {rate['bulk']:,} "
+                f"(x{row['bulk_over_python_can']} python-can, x{row['bulk_over_stream']} stream; "
+                f"bulk stages: read {rate['bulk_read']:,}, prepare {rate['bulk_prepare']:,}, "
+                f"rest {rate['bulk_rest']:,}; without the model's {row['windows']} windows: "
+                f"stream {rate['stream_without_model']:,}, bulk {rate['bulk_without_model']:,})",
+                flush=True,
+            )
+    report = {
+        "python": sys.version.split()[0],
+        "can": can.__version__,
+        "cpu_count": os.cpu_count(),
+        "repeat": args.repeat,
+        "load_average_1min_after": round(os.getloadavg()[0], 2),
+        "rows": rows,
+    }
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    print(f"load average {report['load_average_1min_after']}; JSON: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
