@@ -73,8 +73,9 @@ def _do_evaluate(args: argparse.Namespace) -> int:
 
     truck = load_profile(args.truck)
     paths = {Path(m).stem: Path(m) for m in args.models}
-    if not paths and truck.name == DEFAULT_PROFILE:
-        paths = shipped.available()
+    if not paths:
+        mine = shipped.available(None if truck.name == DEFAULT_PROFILE else truck.name)
+        paths = {Path(name).name: path for name, path in mine.items()}
     if not paths:
         raise UsageError(
             "no models: expected model files, or the shipped vlsd/models/N*.npz"
@@ -108,7 +109,7 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         rls=not args.no_rls,
         workers=args.workers,
         published=published,
-        truck=None if truck.name == DEFAULT_PROFILE else truck,
+        truck=truck,
     )
     paths_out = write(result, args.output)
     print(markdown(result))

@@ -12,6 +12,7 @@ from typing import TypeVar
 
 from vlsd.bus import open_bus
 from vlsd.cli import add_truck_option, require_extra
+from vlsd.dataset import range_masses
 from vlsd.errors import UsageError, check_writable
 from vlsd.progress import Progress
 from vlsd.sim.drivers import Manoeuvre, training_grid
@@ -68,6 +69,7 @@ def _add_fleet_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", help="folder: a day's log per truck, masses.csv")
     p.add_argument("--trucks", type=int, default=3, help="trucks in the fleet")
     p.add_argument("--days", type=int, default=2, help="days of logs per truck")
+    add_truck_option(p)
 
 
 def _add_truck_options(p: argparse.ArgumentParser, scenario: str) -> None:
@@ -95,6 +97,13 @@ def _add_truck_options(p: argparse.ArgumentParser, scenario: str) -> None:
         metavar="LIST",
         default="",
         help="bus quirks of real trucks, comma-separated: " + ", ".join(QUIRKS),
+    )
+    p.add_argument(
+        "--torque-error-pct",
+        type=float,
+        default=0.0,
+        help="the engine's torque estimate (EEC1 SPN 513) reads this many %% high (negative: "
+        "low), a fixed gain error on top of the simulator's operating-point map error",
     )
     p.add_argument("--no-vdc2", action="store_true", help="a truck without ESC (no VDC2)")
     p.add_argument("--no-accs", action="store_true", help="no ACCS group")
@@ -127,7 +136,8 @@ def _add_truck_options(p: argparse.ArgumentParser, scenario: str) -> None:
             type=int,
             choices=(1, 2, 3, 4),
             default=4,
-            help="mass range R_i = [curb, curb + i] t; 9 masses x 440 manoeuvres",
+            help="mass range R_i, the profile's i-th (class2-rigid: [curb, curb + i] t, "
+            "class5-tractor: [curb, curb + 6 i] t); 9 masses x 440 manoeuvres",
         )
         p.add_argument("--format", default="log", help="log suffix for grid runs (log, blf, ...)")
 
@@ -171,8 +181,13 @@ def _spec(args: argparse.Namespace, truck: TruckProfile, mass_kg: float, seed: i
     unknown = [q for q in quirks if q not in QUIRKS]
     if unknown:
         raise UsageError(f"--quirks: expected among {', '.join(QUIRKS)}, but got {unknown[0]}")
+    if not -50.0 <= args.torque_error_pct <= 50.0:
+        raise UsageError(
+            f"--torque-error-pct: expected -50..50 %, but got {args.torque_error_pct:g}"
+        )
     try:
         sensors = SensorConfig(
+            torque_gain=1.0 + args.torque_error_pct / 100.0,
             gearbox=args.gearbox or truck.gearbox,
             vdc2=not args.no_vdc2,
             accs=not args.no_accs,
@@ -201,16 +216,12 @@ def _spec(args: argparse.Namespace, truck: TruckProfile, mass_kg: float, seed: i
     )
 
 
-def grid_masses(range_t: int, curb_mass_kg: float) -> list[float]:
-    """The paper's 9 masses evenly spaced over R_i = [curb, curb + i] t (6.8 t in the paper)."""
-    return [curb_mass_kg + j * range_t * 1000.0 / 8 for j in range(9)]
-
-
 def _do_simulate(args: argparse.Namespace) -> int:
     if args.scenario == "fleet":
         from vlsd.fleet.simulate import write_fleet
 
-        return write_fleet(args.output, args.trucks, args.days, args.seed)
+        truck = load_profile(args.truck)
+        return write_fleet(args.output, args.trucks, args.days, args.seed, truck)
     truck = load_profile(args.truck)
     if args.scenario == "grid":
         return _do_grid(args, truck)
@@ -256,7 +267,9 @@ def _do_grid(args: argparse.Namespace, truck: TruckProfile) -> int:
     out.mkdir(parents=True, exist_ok=True)
     check_writable(str(out / "index.csv"))
     manoeuvres = training_grid()
-    masses = grid_masses(args.range_t, truck.params.curb_mass_kg)
+    # the paper's 9 masses over the profile's R_i (class-2: [6.8, 6.8 + i] t, as the paper's)
+    load_t = truck.protocol_ranges()[args.range_t - 1]
+    masses = range_masses(load_t, curb_kg=truck.params.curb_mass_kg)
     rows = []
     with Progress(len(masses) * len(manoeuvres), f"R{args.range_t} grid") as bar:
         for i, mass in enumerate(masses):

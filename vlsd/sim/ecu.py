@@ -25,6 +25,7 @@ class SensorConfig:
     torque_map_error: float = 0.03  # amplitude of the ECU's torque-estimate error (fraction)
     torque_noise_pct: float = 0.4  # per-sample noise of SPN 513, % of reference torque
     torque_run_bias: float = 0.0  # sigma of a per-run gain error (robustness studies)
+    torque_gain: float = 1.0  # a fixed gain error of the torque estimate (1.03: reads 3 % high)
     rpm_noise: float = 2.0  # rpm
     speed_noise_kmh: float = 0.05
     vdc2_noise_mps2: float = 0.05
@@ -45,6 +46,8 @@ class SensorConfig:
             )
         if self.ec1_length not in range(9, 41):
             raise ValueError(f"Expected an EC1 length of 9..40 bytes, but got {self.ec1_length}.")
+        if not 0.5 <= self.torque_gain <= 1.5:
+            raise ValueError(f"Expected a torque gain of 0.5..1.5, but got {self.torque_gain}.")
 
 
 def torque_map_error(rpm: float, torque_fraction: float, amplitude: float) -> float:
@@ -68,7 +71,7 @@ class Ecus:
         self.ref_nm = params.reference_torque_nm
         self._g = params.gravity_mps2
         self.accel_bias = rng.gauss(0.0, config.accel_bias_sigma_mps2)
-        self.torque_gain = 1.0 + rng.gauss(0.0, config.torque_run_bias)
+        self.torque_gain = config.torque_gain * (1.0 + rng.gauss(0.0, config.torque_run_bias))
 
     def _sensed_accel(self, s: TruckState, noise: float) -> float:
         # A longitudinal accelerometer senses specific force, not acceleration: dv/dt plus the
