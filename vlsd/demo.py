@@ -17,6 +17,7 @@ from pathlib import Path
 
 import can
 
+from vlsd import models
 from vlsd.aggregate import Published
 from vlsd.bus import paced
 from vlsd.config import BusConfig, DaemonConfig, TruckConfig
@@ -49,10 +50,13 @@ class Demo:
             raise UsageError(f"--rate: expected a positive speed factor, but got {rate}")
         profile = load_profile(truck)
         if model is None and profile.name != DEFAULT_PROFILE:
-            raise DataError(
-                f"demo: expected --model FILE made for truck profile {profile.name} "
-                f"(vlsd train --truck {truck}), but vlsd ships models for {DEFAULT_PROFILE} only"
-            )
+            mine = list(models.available(profile.name).values())
+            if not mine:
+                raise DataError(
+                    f"demo: expected --model FILE made for truck profile {profile.name} "
+                    f"(vlsd train --truck {truck}), but vlsd ships none for it"
+                )
+            model = str(mine[-1])
         model_path = model or str(DaemonConfig().model_path())
         metadata = read_metadata(model_path)
         check_model_profile(metadata, profile, f"model {model_path}")

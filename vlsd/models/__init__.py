@@ -1,5 +1,6 @@
 """The shipped models N1-N4 (`vlsd/models/N*.npz`), trained by `scripts/train-models`; the one
-place that names the default model (the daemon's, replay's, the demo's)."""
+place that names the default model (the daemon's, replay's, the demo's). Models for other truck
+profiles lie in a folder each (`vlsd/models/tractor/`, `TRAIN_TRACTOR=1 scripts/train-models`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ from pathlib import Path
 
 NAMES = ("N1", "N2", "N3", "N4")
 DEFAULT = "N4"  # the widest load range
+# truck profile -> its shipped models (the last: the demo's and evaluate's default for it)
+PROFILE_MODELS = {"class5-tractor": ("tractor/N4",)}
 
 
 def shipped(name: str | None = None) -> Path:
@@ -15,5 +18,7 @@ def shipped(name: str | None = None) -> Path:
     return Path(str(resources.files("vlsd.models") / f"{name or DEFAULT}.npz"))
 
 
-def available() -> dict[str, Path]:
-    return {n: p for n in NAMES if (p := shipped(n)).exists()}
+def available(profile: str | None = None) -> dict[str, Path]:
+    """The shipped models by name: N1-N4, or those made for truck `profile`."""
+    names = NAMES if profile is None else PROFILE_MODELS.get(profile, ())
+    return {n: p for n in names if (p := shipped(n)).exists()}
