@@ -291,11 +291,31 @@ def fleet_day(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return next(folder.glob("*.log"))
 
 
+TINY = {
+    "one": "(1700000000.000100) can0 18FEF100#0011223344556677 R\n",
+    "no-j1939": "(1700000000.1) can0 20000080#0000000000000000\n(1700000000.2) can0 123#00\n",
+    "cycles": "(1700000000.1) can0 18FEF100#00112233 R\n(1700000100.1) can0 18FEF100#00 R\n"
+    "(1700000000.1) can0 18FEF100#0011223344556677 R\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(TINY))
+def test_tiny_logs(name: str, tmp_path: Path) -> None:
+    path = tmp_path / f"{name}.log"
+    path.write_text(TINY[name])
+    assert assert_same_replay(path, model_config(reference_torque_nm=None)) == 0
+
+
 def test_fleet_trips_equal_the_streaming_task(
     logs: dict[str, Path], fleet_day: Path, tmp_path: Path
 ) -> None:
     job = FleetJob(str(models.shipped()), model_config(reference_torque_nm=None))
+    (tmp_path / "empty.log").write_text("")
     paths = [fleet_day, logs["troubled"], logs["pulls"], *REAL, tmp_path / "missing.log"]
+    paths += [tmp_path / "empty.log"]
+    for name, text in TINY.items():
+        (tmp_path / f"{name}.log").write_text(text)
+        paths.append(tmp_path / f"{name}.log")
     for path in paths:
         want = log_trips(str(path), job)
         assert bulk_log_trips(str(path), job) == want, path.name

@@ -300,7 +300,7 @@ class BulkPipeline:
         """Every tick and the frame that makes it due (the grid restarts at each start)."""
         dt = 1.0 / self.config.sample_rate_hz
         starts = sorted(set(starts)) if len(t) else []
-        ends = [*starts[1:], len(t)]
+        ends = [*starts[1:], len(t)][: len(starts)]
         at: list[np.ndarray] = []
         times: list[np.ndarray] = []
         for b, e in zip(starts, ends, strict=True):
