@@ -335,3 +335,49 @@ def test_fleet_replay_reader_option(logs: dict[str, Path], tmp_path: Path) -> No
         assert vlsd(["fleet", "replay", *args, "--reader", reader]) == 0
         tables[reader] = pq.read_table(out).to_pylist()
     assert tables["bulk"] == tables["stream"] and len(tables["bulk"]) >= 2
+
+
+# time steps: none (the same time), back within the tolerance, back 5 s, a 2 s gap, or (None)
+# a random step of 0-4 ms
+STEPS = (0.0, -0.005, -5.0, 2.0, None)
+
+
+def random_log(path: Path, seed: int, n: int = 20000) -> Path:
+    """Frames of the tracked groups (and BAM, others) from several senders, random payloads and
+    times that mostly advance but also stall, reorder, jump back and go quiet."""
+    rng = random.Random(seed)
+    codec = Codec.default()
+    pgns = [codec.group(g).pgn for g in ("EEC1", "EEC2", "CCVS1", "ETC1", "ETC2", "VDC2", "ACCS")]
+    pgns += [0xEC00, 0xEB00, 0xFEF2, 0xEE00]
+    lines = []
+    t = 1_700_000_000.0
+    for _ in range(n):
+        step = rng.choices(STEPS, weights=(50, 30, 1, 2, 917))[0]
+        t += rng.uniform(0, 0.004) if step is None else step
+        pgn = rng.choice(pgns)
+        sa = rng.choice((0x00, 0x00, 0x00, 0x03, 0x21, 0x42))
+        if pgn == 0xEC00:  # a BAM announcing EC1 (40 bytes, 6 packets) to all
+            payload = bytes([0x20, 40, 0, 6, 0xFF, 0xE3, 0xFE, 0x00])
+        elif pgn == 0xEB00:
+            payload = bytes([rng.randint(1, 6)]) + bytes(rng.randrange(256) for _ in range(7))
+        else:
+            size = 8 if rng.random() < 0.95 else rng.randint(0, 7)
+            pick = rng.random()
+            payload = bytes(0xFF if pick < 0.2 else rng.randrange(256) for _ in range(size))
+        can_id = (6 << 26) | ((pgn | 0xFF if pgn < 0xF000 else pgn) << 8) | sa
+        lines.append(f"({t:.6f}) can0 {can_id:08X}#{payload.hex().upper()} R\n")
+    path.write_text("".join(lines))
+    return path
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_random_frames_give_the_same_counts(seed: int, tmp_path: Path) -> None:
+    path = random_log(tmp_path / "random.log", seed)
+    for overrides in ({}, {"accel_source": "vdc2", "gearbox": "auto", "sources": {"EEC2": 0}}):
+        config = dataclasses.replace(PipelineConfig(reference_torque_nm=2000.0), **overrides)
+        want, stream = stream_windows(path, config)
+        got, bulk = bulk_windows(path, config)
+        assert_same_windows(want, got)
+        assert bulk.stats() == stream.stats()
+    assert stream.stats().events["time_jump"] > 0 and stream.stats().events["other_sender"] > 0
+    assert_same_replay(path, model_config(reference_torque_nm=None))
