@@ -152,3 +152,24 @@ def test_the_torque_error_option_scales_the_reported_torque_only(tmp_path: Path)
     assert done.returncode == 64 and "--torque-error-pct: expected -50..50 %, but got 60" in (
         done.stderr
     )
+
+
+def test_the_demo_drives_the_tractor_with_its_shipped_model(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One and a half minutes of the tailored WLTC (1,500-1,590 s: the tractor reaches 12th gear
+    by 1,540 s), at the default speed factor, onto a virtual bus."""
+    import functools
+
+    import vlsd.demo
+    from vlsd.sim.cycle import SpeedTrace, tailored_wltc
+    from vlsd.sim.scenario import CycleRun
+
+    cycle = tailored_wltc()
+    part = (cycle.t_s >= 1500.0) & (cycle.t_s <= 1590.0)
+    trace = SpeedTrace(cycle.t_s[part] - 1500.0, cycle.speed_mps[part])
+    monkeypatch.setattr(vlsd.demo, "CycleRun", functools.partial(CycleRun, trace=trace))
+    assert main(["demo", "--truck", "class5-tractor", "--mass-kg", "27000", "--seed", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "truck: 27000 kg" in out and "top gear (12th)" in out
+    assert "converging (" in out  # its 12th-gear windows reached the tractor's network

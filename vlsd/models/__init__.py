@@ -1,6 +1,6 @@
 """The shipped models N1-N4 (`vlsd/models/N*.npz`), trained by `scripts/train-models`; the one
 place that names the default model (the daemon's, replay's, the demo's). Models for other truck
-profiles lie in a folder each (`vlsd/models/tractor/`, `TRAIN_TRACTOR=1 scripts/train-models`)."""
+profiles lie in a folder each (`vlsd/models/tractor/`, `scripts/train-tractor`)."""
 
 from __future__ import annotations
 
