@@ -6,7 +6,7 @@ as JSON (default out/bench-fleet.json). Ray is started before each Ray run and i
 apart (a cluster pays it once, not per batch). The load average is recorded: on a shared machine
 other work takes cores from the workers.
 
-    .venv/bin/python bench/fleet.py [--trucks 4] [--days 2] [--workers 1 2]
+    .venv/bin/python bench/fleet.py [--trucks 4] [--days 2] [--workers 1 2] [--reader bulk]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from vlsd.cli import main as vlsd
 from vlsd.fleet.engine import start_ray
 
 
-def run(folder: Path, out: Path, workers: int) -> dict[str, float | None]:
+def run(folder: Path, out: Path, workers: int, reader: str = "bulk") -> dict[str, float | None]:
     """One replay of the fleet; Ray (for workers > 1) started first and timed apart."""
     ray_start_s = 0.0
     if workers > 1:
@@ -32,7 +32,8 @@ def run(folder: Path, out: Path, workers: int) -> dict[str, float | None]:
         start_ray(workers, None)
         ray_start_s = time.perf_counter() - t0
     start, cpu_start = time.perf_counter(), time.process_time()
-    code = vlsd(["fleet", "replay", str(folder), "-o", str(out), "--workers", str(workers)])
+    args = ["fleet", "replay", str(folder), "-o", str(out), "--workers", str(workers)]
+    code = vlsd([*args, "--reader", reader])
     wall_s = time.perf_counter() - start
     cpu_s = time.process_time() - cpu_start  # this process only: the serial run's whole work
     assert code == 0, code
@@ -63,6 +64,7 @@ def main() -> None:
     ap.add_argument("--trucks", type=int, default=4)
     ap.add_argument("--days", type=int, default=2)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--reader", choices=("bulk", "stream"), default="bulk")
     ap.add_argument("--json", default="out/bench-fleet.json")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
@@ -73,7 +75,7 @@ def main() -> None:
             + ["-o", str(folder)]
         )
         simulate_s = time.perf_counter() - t0
-        results = [run(folder, Path(tmp) / f"w{w}.parquet", w) for w in args.workers]
+        results = [run(folder, Path(tmp) / f"w{w}.parquet", w, args.reader) for w in args.workers]
     base = results[0]["frames_per_s"]
     for r in results:
         r["speed_up"] = round(r["frames_per_s"] / base, 2)
@@ -86,6 +88,7 @@ def main() -> None:
     report = {
         "trucks": args.trucks,
         "days": args.days,
+        "reader": args.reader,
         "simulate_s": round(simulate_s, 1),
         "cpu_count": os.cpu_count(),
         "load_average_1min_after": round(os.getloadavg()[0], 2),
