@@ -4,6 +4,7 @@ the same values decoded, the same windows, counts, estimates and summary."""
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import random
 from collections import Counter
 from pathlib import Path
@@ -167,7 +168,11 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
-def test_candump_lines_read_as_the_line_parser_reads_them(tmp_path: Path) -> None:
+@pytest.mark.parametrize("block", [1 << 20, 97])
+def test_candump_lines_read_as_the_line_parser_reads_them(
+    block: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("vlsd.bulk.frames.BLOCK_BYTES", block)  # lines across block ends too
     text = (
         "(1700000000.000100) can0 18FEF100#0011223344556677 R\n"
         "(1700000000.000200) can0 18FEF100#00112233\r\n"
@@ -188,8 +193,9 @@ def test_candump_lines_read_as_the_line_parser_reads_them(tmp_path: Path) -> Non
         "(1700000000.001200) can0 18FEF100#\n"
         "(1700000000.001300) can0 1FFFFFFF#0102030405060708"
     )
-    path = tmp_path / "odd.log"
-    path.write_bytes(text.encode())
+    path = tmp_path / "odd.log.gz"
+    with gzip.open(path, "wb") as f:
+        f.write(text.encode())
     counts_stream: Counter[str] = Counter()
     want = list(read_log(path, counts_stream))
     counts: Counter[str] = Counter()

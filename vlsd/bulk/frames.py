@@ -18,12 +18,15 @@ from __future__ import annotations
 import gzip
 import math
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
 
+from vlsd.errors import DataError
 from vlsd.j1939.codec import Group
 from vlsd.logs import CAN_ERR_FLAG, MAX_ABS_TIMESTAMP_S, _read_candump_l, log_format, read_log
 
@@ -258,17 +261,30 @@ def _take(frames: Frames, rows: np.ndarray) -> Frames:
     )
 
 
-def _read_bytes(path: Path) -> bytes:
+BLOCK_BYTES = 32 << 20  # text parsed at a time (about 600,000 candump lines)
+
+
+def _blocks(path: Path) -> Iterator[bytes]:
+    """The file (gunzipped) in blocks of whole lines."""
     with open(path, "rb") as f:
         head = f.read(2)
-    opener = gzip.open if head == b"\x1f\x8b" else open
+    opener: Any = gzip.open if head == b"\x1f\x8b" else open
     with opener(path, "rb") as f:
-        return f.read()
+        rest = b""
+        while block := f.read(BLOCK_BYTES):
+            text = rest + block
+            cut = text.rfind(b"\n") + 1
+            rest = text[cut:]
+            if cut:
+                yield text[:cut]
+        if rest:
+            yield rest
 
 
 def read_frames(path: str | Path, stats: Counter[str] | None = None) -> tuple[Frames, str]:
     """The messages of a log as arrays, and its format (`vlsd.logs.log_format`). `stats` gets
-    what `read_log` counts: `frames`, `bad_lines`, `bad_timestamps`, ..."""
+    what `read_log` counts: `frames`, `bad_lines`, `bad_timestamps`, ... candump -L is parsed a
+    block at a time, so only the arrays stay (about 40 bytes a frame)."""
     counts: Counter[str] = stats if stats is not None else Counter()
     fmt = log_format(path)
     p = Path(path)
@@ -276,12 +292,10 @@ def read_frames(path: str | Path, stats: Counter[str] | None = None) -> tuple[Fr
         frames = _from_rows([_row(m) for m in read_log(path, counts)])
         return frames, fmt
     try:
-        raw = _read_bytes(p)
+        parts = [_parse_candump_l(np.frombuffer(b, dtype=np.uint8), counts) for b in _blocks(p)]
     except (OSError, EOFError) as exc:
-        from vlsd.errors import DataError
-
         raise DataError(f"log {path}: cannot read ({str(exc).splitlines()[0]})") from None
-    frames = _parse_candump_l(np.frombuffer(raw, dtype=np.uint8), counts)
+    frames = _concat(parts) if parts else _from_rows([])
     good = np.isfinite(frames.t) & (np.abs(frames.t) <= MAX_ABS_TIMESTAMP_S)
     if not good.all():
         counts["bad_timestamps"] += int((~good).sum())
