@@ -120,7 +120,7 @@ def measure(path: Path, config: PipelineConfig, repeat: int) -> dict[str, Any]:
     return row
 
 
-def main() -> int:
+def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=600.0, help="simulated bus time")
     parser.add_argument("--real", nargs="*", type=Path, help="real candump -L captures")
@@ -159,11 +159,11 @@ def main() -> int:
         "load_average_1min_after": round(os.getloadavg()[0], 2),
         "rows": rows,
     }
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
-    print(f"load average {report['load_average_1min_after']}; JSON: {args.json}")
-    return 0
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(f"wrote {out} (load average {report['load_average_1min_after']} after the run)")
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    main()
