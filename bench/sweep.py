@@ -170,12 +170,16 @@ def steadiness(args: argparse.Namespace, spec: DatasetSpec, base: TrainConfig) -
             }
         )
     window = windows[0].x if windows[0].x is not None else hx[0]
-    per_window_us = _inference_us([models[i] for i in range(k)], window)
+    one_us, ensemble_us = _inference_us(models[:1], window), _inference_us(models[:k], window)
 
     def spread(values: list[float]) -> dict[str, float]:
         sd = statistics.stdev(values) if len(values) > 1 else 0.0
-        return {"mean": round(statistics.mean(values), 3), "sd": round(sd, 3),
-                "min": min(values), "max": max(values)}  # fmt: skip
+        return {
+            "mean": round(statistics.mean(values), 3),
+            "sd": round(sd, 3),
+            "min": min(values),
+            "max": max(values),
+        }
 
     return {
         "networks": len(grid),
@@ -190,7 +194,7 @@ def steadiness(args: argparse.Namespace, spec: DatasetSpec, base: TrainConfig) -
             "picked_val": spread([x["picked_val_t13_pct"] for x in groups]),
             "ensemble": spread([x["ensemble_t13_pct"] for x in groups]),
         },
-        "ensemble_inference_us_per_window": per_window_us,
+        "inference_us_per_window": {"one": one_us, "ensemble": ensemble_us},
         "heldout_windows": len(hy),
         "wall_s": round(time.monotonic() - t0, 1),
         "task_cpu_s": round(meter.task_cpu_s, 1),
@@ -208,6 +212,31 @@ def _inference_us(models: Sequence[LstmModel], window: np.ndarray) -> float:
     return round(float(np.median(times)) * 1e6, 1)
 
 
+def report_inference(k: int, path: str) -> None:
+    """One window (drawn within the normalisation's range) through N1 and through N1..Nk."""
+    from vlsd import models
+    from vlsd.model.file import load_model
+
+    shipped = [load_model(str(models.shipped(f"N{i}"))) for i in range(1, k + 1)]
+    norm = shipped[0].metadata["normalisation"]
+    lo, hi = np.asarray(norm["feature_min"]), np.asarray(norm["feature_max"])
+    u = np.random.default_rng(0).uniform(size=(shipped[0].window_len, len(lo)))
+    window = lo + u * (hi - lo)
+    figures = {
+        "one_us": _inference_us(shipped[:1], window),
+        "k": k,
+        "k_us": _inference_us(shipped, window),
+        "loadavg_1min": os.getloadavg()[0],
+    }
+    print(
+        f"one window: 1 network {figures['one_us']} µs, {k} one after another "
+        f"{figures['k_us']} µs (median of 200; load {figures['loadavg_1min']:.1f})"
+    )
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as out:
+        json.dump(figures, out, indent=1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--range-t", type=float, default=4.0)
@@ -222,8 +251,18 @@ def main() -> None:
     parser.add_argument("--per-group", type=int, default=2)
     parser.add_argument("--heldout-cycles", type=int, default=6)
     parser.add_argument("--test-step-kg", type=float, default=200.0)
+    parser.add_argument(
+        "--inference",
+        type=int,
+        default=0,
+        metavar="K",
+        help="only time one window through 1 and K (<= 4) shipped networks",
+    )
     parser.add_argument("--json", default="out/bench-sweep.json")
     args = parser.parse_args()
+    if args.inference:
+        report_inference(args.inference, args.json)
+        return
     masses = 9 if args.steadiness else args.masses
     spec = DatasetSpec(range_t=args.range_t, masses=masses, manoeuvre_stride=args.stride)
     base = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, dropout=0.0, threads=1)
@@ -235,12 +274,20 @@ def main() -> None:
     if args.steadiness:
         report["steadiness"] = steadiness(args, spec, base)
         s = report["steadiness"]
-        print(f"{s['networks']} networks in {args.groups} groups of {args.per_group}, "
-              f"test T1-T3 worst % over the groups (mean, sd):")  # fmt: skip
+        print(
+            f"{s['networks']} networks in {args.groups} groups of {args.per_group}, "
+            f"test T1-T3 worst % over the groups (mean, sd):"
+        )
         for name, v in s["spread_t13_pct"].items():
-            print(f"  {name:15s} mean {v['mean']:6.2f}  sd {v['sd']:5.2f}  "
-                  f"[{v['min']:.2f}, {v['max']:.2f}]")  # fmt: skip
-        print(f"ensemble of {args.per_group}: {s['ensemble_inference_us_per_window']} µs a window")
+            print(
+                f"  {name:15s} mean {v['mean']:6.2f}  sd {v['sd']:5.2f}  "
+                f"[{v['min']:.2f}, {v['max']:.2f}]"
+            )
+        us = s["inference_us_per_window"]
+        print(
+            f"one window, one network: {us['one']} µs; the ensemble of {args.per_group} "
+            f"(one after another): {us['ensemble']} µs"
+        )
     else:
         grid = [Member(f"seed{s}", replace(base, seed=int(s))) for s in args.seeds.split(",")]
         runs = []
@@ -249,10 +296,12 @@ def main() -> None:
             figures, ds, results = timed_sweep(spec, grid, workers)
             runs.append(figures)
             weights.append([r.weights for r in results])
-            print(f"{workers} worker(s): {len(ds.x)} windows from {len(spec.runs())} runs, "
-                  f"{len(grid)} networks x {args.epochs} epochs: wall {figures['wall_s']} s "
-                  f"(Ray start {figures['ray_start_s']}, dataset {figures['dataset_wall_s']}, "
-                  f"training {figures['train_wall_s']}), CPU {figures['cpu_s']} s")  # fmt: skip
+            print(
+                f"{workers} worker(s): {len(ds.x)} windows from {len(spec.runs())} runs, "
+                f"{len(grid)} networks x {args.epochs} epochs: wall {figures['wall_s']} s "
+                f"(Ray start {figures['ray_start_s']}, dataset {figures['dataset_wall_s']}, "
+                f"training {figures['train_wall_s']}), CPU {figures['cpu_s']} s"
+            )
         pairs = zip(weights[0], weights[1], strict=True)
         same = all(np.array_equal(a[key], b[key]) for a, b in pairs for key in a)
         print(f"same weights on 1 and {args.workers} workers: {same}")
