@@ -80,14 +80,17 @@ def test_a_sweep_on_ray_writes_its_networks_summary_and_pick(
     single = tmp_path / "single.npz"
     assert main([*common, "--workers", "1", "-o", str(single)]) == 0
     out = tmp_path / "picked.npz"
-    args = ["--seeds", "0,1", "--workers", "2", "--heldout-cycles", "1", "--test-step-kg", "0"]
+    args = ["--seeds", "0,1", "--workers", "2", "--heldout-cycles", "1", "--test-step-kg", "1000"]
     assert main([*common, *args, "-o", str(out), "--sweep-dir", str(tmp_path / "sw")]) == 0
     summary = json.loads((tmp_path / "sw" / "summary.json").read_text())
     names = [r["name"] for r in summary["members"]]
     assert names == ["seed0-h16x16-lr0.0025", "seed1-h16x16-lr0.0025"]
     heldout = {r["name"]: r["heldout"]["rmse_kg"] for r in summary["members"]}
     assert summary["picked"] == min(heldout, key=heldout.__getitem__)
-    assert summary["heldout_windows"] > 0 and "test" not in summary["members"][0]
+    assert summary["heldout_windows"] > 0
+    for row in summary["members"]:  # the test cycle at curb + 0 and + 1,000 kg: reported
+        assert list(row["test"]) == ["T1", "T2", "T3", "T4", "T5", "T6"]
+        assert row["test_t13_worst_pct"] == max(row["test"][w] for w in ("T1", "T2", "T3"))
     picked = load_model(str(out))
     assert picked.metadata["sweep"]["picked"] == summary["picked"]
     member = load_model(str(tmp_path / "sw" / f"{summary['picked']}.npz"))

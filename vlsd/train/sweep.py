@@ -22,14 +22,13 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import os
 import random
 import sys
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -40,6 +39,9 @@ from vlsd.model.runtime import LstmModel
 from vlsd.pipeline import PipelineConfig
 from vlsd.sim.cycle import SpeedTrace
 from vlsd.train.loop import TrainConfig, TrainResult, train
+
+if TYPE_CHECKING:
+    from vlsd.truck.profile import TruckProfile
 
 # Held-out cycles: seeds far above any training run's (dataset seed * 1,000,003 + run) and the
 # test cycle's (0..20), so none shares its sensor noise or jitter.
@@ -67,8 +69,9 @@ def members(base: TrainConfig, args: argparse.Namespace) -> list[Member]:
     for seed, sizes, lr in itertools.product(seeds, hidden, lrs):
         name = f"seed{seed}-h{'x'.join(map(str, sizes))}-lr{lr:g}"
         out.append(Member(name, replace(base, seed=seed, hidden_sizes=tuple(sizes), lr=lr)))
-    if len({m.name for m in out}) != len(out):
-        raise UsageError(f"the sweep repeats a network: expected distinct values, got {args}")
+    names = [m.name for m in out]
+    if len(set(names)) != len(names):
+        raise UsageError(f"expected distinct networks in the sweep, but got {', '.join(names)}")
     return out
 
 
@@ -144,21 +147,29 @@ def heldout_set(
     return np.stack(xs), np.asarray(ys)
 
 
-def _test_cycle(config: PipelineConfig, item: tuple[int, float]) -> Any:
-    from vlsd.evaluate import cycle_windows
+def _test_cycle(
+    context: tuple[PipelineConfig, TruckProfile | None], item: tuple[int, float]
+) -> Any:
+    from vlsd.evaluate import condition_cycle
 
+    config, truck = context
     k, mass = item
-    return cycle_windows(mass, config, seed=k)
+    return condition_cycle(mass, {"": config}, seed=k, truck=truck).windows[""]
 
 
 def test_cycle_windows(
-    spec: DatasetSpec, config: PipelineConfig, step_kg: float, mapper: Mapper
+    spec: DatasetSpec,
+    config: PipelineConfig,
+    step_kg: float,
+    mapper: Mapper,
+    truck: TruckProfile | None = None,
 ) -> list[Any]:
     """The tailored WLTC's T1-T6 windows at curb + 0, step, ... over the range, the k-th with
-    seed k, as `vlsd evaluate --mass-step-kg STEP` cuts them."""
+    seed k, as `vlsd evaluate --mass-step-kg STEP` cuts them; the truck of profile `truck`
+    (default: the class-2 reference truck, whose `params` `spec` must then have)."""
     curb = spec.params.curb_mass_kg
     masses = [curb + k * step_kg for k in range(int(spec.range_t * 1000.0 / step_kg + 1e-9) + 1)]
-    per_mass = mapper(_test_cycle, list(enumerate(masses)), shared=config)
+    per_mass = mapper(_test_cycle, list(enumerate(masses)), shared=(config, truck))
     return [w for windows in per_mass for w in windows]
 
 
@@ -250,6 +261,7 @@ def run_sweep(
     """`vlsd train` with --seeds / --hidden / --lrs: train, judge and pick; write the networks,
     the summary and the picked network."""
     from vlsd.cli.train import run_map, train_config
+    from vlsd.truck.profile import load_profile
 
     pick_by = args.pick if args.heldout_cycles else "val"
     out_dir = Path(args.sweep_dir or args.output[: -len(".npz")] + ".sweep")
@@ -257,15 +269,15 @@ def run_sweep(
     grid = members(train_config(args), args)
     mapper: Mapper = run_map(args) or partial(map_tasks, workers=1)
     say = partial(print, file=sys.stderr)
-    say(f"sweep: {len(grid)} networks on {getattr(args, 'workers', None) or os.cpu_count()} "
-        f"workers{f' of {args.address}' if args.address else ''}")  # fmt: skip
+    say(f"sweep: {len(grid)} networks")
     results = train_members(ds, metadata, grid, mapper)
     heldout = None
     if args.heldout_cycles:
         heldout = heldout_set(spec, config, args.heldout_cycles, mapper)
     test_windows = []
     if args.test_step_kg:
-        test_windows = test_cycle_windows(spec, config, args.test_step_kg, mapper)
+        truck = load_profile(args.truck)
+        test_windows = test_cycle_windows(spec, config, args.test_step_kg, mapper, truck)
     rows = []
     for member, result in zip(grid, results, strict=True):
         result.save(str(out_dir / f"{member.name}.npz"))
