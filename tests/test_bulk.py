@@ -8,6 +8,7 @@ import gzip
 import random
 from collections import Counter
 from pathlib import Path
+from typing import cast
 
 import can
 import numpy as np
@@ -144,10 +145,12 @@ def assert_same_replay(path: Path, config: PipelineConfig) -> int:
     """Replay and bulk replay of one log agree window by window and in the summary; the number
     of windows."""
     shipped = models.shipped()
-    a = run_replay(path, Session.from_path(shipped, config))
-    b = replay_bulk(path, BulkSession.from_path(shipped, config))
+    stream, bulk = Session.from_path(shipped, config), BulkSession.from_path(shipped, config)
+    a = run_replay(path, stream)
+    b = replay_bulk(path, cast(BulkSession, bulk))
     assert b.windows == a.windows
     assert b.summary == a.summary
+    assert bulk.stats() == stream.stats()
     return len(a.windows)
 
 
