@@ -147,7 +147,8 @@ def start_ray(workers: int, address: str | None) -> bool:
         if address is not None:
             ray.init(address=address, **quiet)
         else:
-            ray.init(num_cpus=workers, include_dashboard=False, **quiet)
+            # "local": a new instance even where `ray start` left one to connect to
+            ray.init(address="local", num_cpus=workers, include_dashboard=False, **quiet)
     except (ConnectionError, RuntimeError, ValueError) as exc:
         where = f"the Ray cluster at {address}" if address else "a local Ray"
         raise DataError(f"cannot start {where}: {str(exc).splitlines()[0]}") from None
