@@ -212,13 +212,10 @@ class BulkPipeline:
         self._frames: Frames | None = None
 
     # -- preparing the whole log
-    def prepare(self, frames: Frames, moving_above: float | None = None) -> list[int]:
+    def prepare(self, frames: Frames) -> list[int]:
         """Work out the log; the rows of `frames` to feed, in order: one per event (each
         preceded by `at(row)`; other frames may be fed too, they change nothing); then
-        `finish`. The session's loading-stop looks (`look_rows`, at `look_times`) are events
-        too, except, given `moving_above` (the aggregator's standstill speed), those after
-        which the speed held is above it and was at the look before and is at the one after: a
-        look at a moving truck only ends a standstill, which the first of them has done."""
+        `finish`."""
         p = self.pipeline
         counters = p._counters
         j1939 = np.flatnonzero(frames.kind == KIND_J1939)
@@ -245,12 +242,7 @@ class BulkPipeline:
         for i, tick in zip(tick_at.tolist(), tick_t.tolist(), strict=True):
             ticks.setdefault(i, []).append(tick)
         self._tp = set(tp)
-        self.look_rows = rows[observe].tolist()
-        self.look_times = t[observe].tolist()
-        looks = set(observe)
-        if moving_above is not None:
-            looks -= self._idle_looks(observe, moving_above)
-        events = sorted(boundaries | set(ticks) | self._tp | looks)
+        events = sorted(boundaries | set(ticks) | self._tp | set(observe))
         self._events = events
         ev = np.array(events, dtype=np.int64)
         jumps_arr = np.array(jumps, dtype=np.int64)
@@ -287,20 +279,6 @@ class BulkPipeline:
         event_rows = rows[ev].tolist()
         self._event_of = {row: k for k, row in enumerate(event_rows)}
         return event_rows
-
-    def _idle_looks(self, looks: list[int], above: float) -> set[int]:
-        """The looks inside runs of looks at which the speed held is above `above` (whatever
-        its freshness: a stale one reads as unknown, not standing still either)."""
-        speed = self.pipeline._signals.by_name["speed_mps"]
-        h = next((h for h in self.histories if h.signal is speed), None)
-        if h is None or len(looks) < 3:
-            return set()
-        at = np.array(looks, dtype=np.int64)
-        pos = np.searchsorted(h.idx, at, side="right")
-        value = np.where(pos > 0, np.asarray(h.value)[np.maximum(pos - 1, 0)], 0.0)
-        moving = value > above
-        inside = moving[1:-1] & moving[:-2] & moving[2:]
-        return set(at[1:-1][inside].tolist())
 
     def at(self, row: int) -> None:
         """The next frame fed is this row of the log."""

@@ -66,7 +66,7 @@ class BulkSession(Session):
         be fed (with the session as it then stands)."""
         bulk = BulkPipeline(self.config)
         self._pipeline = cast(Any, bulk)
-        events = bulk.prepare(frames, self._aggregator.config.standstill_mps)
+        events = bulk.prepare(frames)
         t = frames.t
         usable = np.flatnonzero((t >= 0.0) & (t <= MAX_TIMESTAMP_S))
         jumps, gaps, _, _ = time_breaks(t[usable], POWER_CYCLE_GAP_S, at_least=True)
@@ -77,16 +77,9 @@ class BulkSession(Session):
         kinds = frames.kind[rows].tolist()
         ids = frames.can_id[rows].tolist()
         tp = bulk.tp_rows
-        looks, look_times = bulk.look_rows, bulk.look_times
-        k = 0
         for row, kind, can_id, t_s in zip(rows, kinds, ids, t[rows].tolist(), strict=True):
             if before is not None and row in hooked:
                 before(row)
-            # the session's last look as it would stand had it seen every frame (some looks are
-            # not fed: see BulkPipeline.prepare)
-            while k < len(looks) and looks[k] < row:
-                self._last_observe_t = look_times[k]
-                k += 1
             bulk.at(row)
             cycles.row = row
             data = frames.payload(row) if row in tp else b""
