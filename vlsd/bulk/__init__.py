@@ -1,0 +1,12 @@
+"""The bulk path: a whole log at a time, as arrays, for batch work (`vlsd fleet replay`).
+
+- `frames`: a log read into arrays (candump -L parsed by array operations) and the tracked
+  groups decoded by array bit operations;
+- `pipeline`: `BulkPipeline`, the streaming pipeline's semantics over the whole log (each
+  signal's state worked out by arrays, the pipeline's own gate and windows at the ticks);
+- `replay`: `BulkSession` (the daemon's session on the bulk pipeline) and `replay_bulk`, the
+  same report as `vlsd.replay.run_replay`;
+- `trips`: `bulk_log_trips`, the same rows as `vlsd.fleet.trips.log_trips`.
+
+The daemon and `vlsd replay` keep the streaming path; nothing here is imported by them.
+"""
