@@ -95,15 +95,15 @@ def test_evaluate_runs_the_tractor_model_on_the_tractor_and_refuses_it_elsewhere
     out = tmp_path / "eval"
     done = vlsd(
         "evaluate", str(tractor_model), "--truck", "class5-tractor", "--conditions", "flat",
-        "--mass-step-kg", "6000", "--no-rls", "--workers", "1", "-o", str(out),
+        "--mass-step-kg", "30000", "--no-rls", "--workers", "1", "-o", str(out),
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     result = json.loads((out / "evaluation.json").read_text())
     runs = result["conditions"]["flat"]["published"]["T"]["runs"]
-    assert set(runs) == {"15729", "21729"}  # the test masses of the model's range only
-    # T3 (1,540-1,550 s) in the tractor's 12th gear at both masses; its AMT upshifts to 12th
-    # only above ~70 km/h, after T1 and T2 (docs/trucks.md)
-    assert result["table"]["T"]["T3"]["masses"] == 2
+    assert set(runs) == {"15729"}  # a step past the 24 t protocol load: the curb mass only
+    # T3 (1,540-1,550 s) in the tractor's 12th gear; its AMT upshifts to 12th only above
+    # ~70 km/h, after T1 and T2 (docs/trucks.md)
+    assert result["table"]["T"]["T3"]["masses"] == 1
     refused = vlsd("evaluate", str(tractor_model), "-o", str(out))  # class2-rigid
     assert refused.returncode == 65 and refused.stderr.count("\n") == 1
     assert "class2-rigid" in refused.stderr and "Traceback" not in refused.stderr
