@@ -20,6 +20,7 @@ DEFAULT_ACCEL_SOURCE = "wheel"
 DEFAULT_STALENESS_S = {
     "speed_mps": 0.35,  # CCVS1, 100 ms
     "accel_mps2": 0.15,  # VDC2 10 ms / ACCS 20 ms; derived: from CCVS1
+    "sensed_accel_mps2": 0.15,  # VDC2, 10 ms (the trip fit's accelerometer)
     "engine_speed_rpm": 0.15,  # EEC1, 10-20 ms
     "actual_torque_pct": 0.15,  # EEC1
     "pedal_pct": 0.25,  # EEC2, 50 ms

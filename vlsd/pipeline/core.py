@@ -13,10 +13,12 @@ from dataclasses import dataclass, field, replace
 from vlsd.j1939.codec import Codec, Group
 from vlsd.j1939.ids import PGN_TP_CM, PGN_TP_DT, is_pdu1
 from vlsd.j1939.tp import BamReassembler
-from vlsd.pipeline.config import PipelineConfig
+from vlsd.pipeline.config import FEATURES, PipelineConfig
 from vlsd.pipeline.gate import REASONS, REQUIRED, Gate
 from vlsd.pipeline.signals import (
     ACCEL_GROUPS,
+    SENSED_ACCEL,
+    SENSED_GROUP,
     SOURCE_GROUPS,
     TRACKED,
     SignalReport,
@@ -43,6 +45,8 @@ class Pipeline:
         tracked = dict(TRACKED)
         if cfg.accel_source in ACCEL_GROUPS:
             tracked[(ACCEL_GROUPS[cfg.accel_source], "accel_mps2")] = "accel_mps2"
+        else:  # the accelerometer too, for the trip fit's grade (never gated on)
+            tracked[(SENSED_GROUP, "accel_mps2")] = SENSED_ACCEL
         by_group: dict[str, list[tuple[str, str]]] = {}  # group -> [(codec feature, signal)]
         for (group, feature), name in tracked.items():
             by_group.setdefault(group, []).append((feature, name))
@@ -76,7 +80,7 @@ class Pipeline:
         self._last_t_s: float | None = None
         self._dt = 1.0 / cfg.sample_rate_hz
         self._grid = Grid(self._dt)
-        self._buffer = WindowBuffer(cfg.window_len, cfg.hop_len, self._dt)
+        self._buffer = WindowBuffer(cfg.window_len, cfg.hop_len, self._dt, len(FEATURES))
 
     # -- input
     def feed(self, t_s: float, can_id: int, data: bytes) -> list[Window]:
@@ -163,6 +167,7 @@ class Pipeline:
             sig["engine_speed_rpm"].value,
             sig["actual_torque_pct"].value / 100.0 * ref,
             sig["pedal_pct"].value,
+            *self._signals.accelerations(t),
         )
         self._accepted += 1
         window = self._buffer.add(t, row, flag)

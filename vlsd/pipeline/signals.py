@@ -33,6 +33,10 @@ TRACKED = {
     ("ETC2", "current_gear"): "current_gear",
 }
 ACCEL_GROUPS = {"vdc2": "VDC2", "accs": "ACCS"}  # accel_source -> its group ("wheel": CCVS1)
+# The accelerometer read besides the wheel speed when the network's acceleration is derived from
+# wheel speed: it senses g sin(grade) too, which the trip fit (vlsd.tripfit) needs.
+SENSED_ACCEL = "sensed_accel_mps2"
+SENSED_GROUP = "VDC2"
 TRACKED_GROUPS = tuple(dict.fromkeys(group for group, _ in TRACKED))  # each once, in order
 # Every single-frame group the pipeline may read: the daemon's receive filters and the config's
 # `sources` keys are drawn from this one list.
@@ -56,8 +60,8 @@ MAX_ACCEL_MISMATCH_MPS2 = 2.0
 def groups_read(accel_source: str) -> tuple[str, ...]:
     """The single-frame groups a pipeline with this acceleration source reads (EC1, which
     arrives by transport protocol, aside)."""
-    extra = (ACCEL_GROUPS[accel_source],) if accel_source in ACCEL_GROUPS else ()
-    return (*TRACKED_GROUPS, *extra)
+    extra = ACCEL_GROUPS.get(accel_source, SENSED_GROUP)
+    return (*TRACKED_GROUPS, extra)
 
 
 def source_key(sources: dict[str, int], group: str, name: str) -> int | None:
@@ -339,6 +343,23 @@ class Signals:
             return False
         return abs(self.by_name["accel_mps2"].value - w.value) > MAX_ACCEL_MISMATCH_MPS2
 
+    def accelerations(self, t: float) -> tuple[float, float]:
+        """(wheel-speed slope, accelerometer) at t, NaN where not held fresh: what the trip fit
+        reads besides the network's inputs."""
+        nan = math.nan
+        if self.derived is not None:  # the network's acceleration is the wheel speed's slope
+            wheel, sensed = "accel_mps2", SENSED_ACCEL
+        else:
+            wheel, sensed = "", "accel_mps2"
+        if wheel:
+            a_wheel = self.by_name[wheel].value if self.fresh(wheel, t) is None else nan
+        else:
+            w = self.wheel_slope
+            fresh = w is not None and w.fresh(t, self.stale_s["speed_mps"])
+            a_wheel = w.value if fresh and w is not None else nan
+        a_sensed = self.by_name[sensed].value if self.fresh(sensed, t) is None else nan
+        return a_wheel, a_sensed
+
     def engine_sa(self) -> int | None:
         sa = self.by_name["engine_speed_rpm"].sa
         return None if sa == NO_SOURCE else sa
@@ -360,6 +381,8 @@ class Signals:
 __all__ = [
     "ACCEL_GROUPS",
     "REFERENCE_TORQUE_RANGE_NM",
+    "SENSED_ACCEL",
+    "SENSED_GROUP",
     "SOURCE_GROUPS",
     "SOURCE_SIGNALS",
     "TRACKED",

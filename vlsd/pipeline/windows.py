@@ -12,15 +12,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# The columns of `Window.aux`: wheel speed's slope and the accelerometer (VDC2 or ACCS), m/s2.
+AUX = ("wheel_accel_mps2", "sensed_accel_mps2")
+
 
 @dataclass
 class Window:
-    """An accepted window: `x` is (window_len, len(FEATURES)) in FEATURES' units."""
+    """An accepted window: `x` is (window_len, len(FEATURES)) in FEATURES' units; `aux` is
+    (window_len, len(AUX)): the accelerations the trip fit reads (NaN where not held)."""
 
     t_start_s: float
     t_end_s: float
     x: np.ndarray
     flags: frozenset[str] = frozenset()  # flag-only gate reasons met inside the window
+    aux: np.ndarray | None = None
 
 
 class Grid:
@@ -45,9 +50,11 @@ class Grid:
 
 
 class WindowBuffer:
-    """Consecutive accepted samples; every `hop_len` of them past `window_len` make a Window."""
+    """Consecutive accepted samples; every `hop_len` of them past `window_len` make a Window.
+    A row's first `width` values are the window's `x`, the rest its `aux`."""
 
-    def __init__(self, window_len: int, hop_len: int, dt: float) -> None:
+    def __init__(self, window_len: int, hop_len: int, dt: float, width: int | None = None) -> None:
+        self.width = width
         self.window_len = window_len
         self.hop_len = hop_len
         self.dt = dt
@@ -62,8 +69,13 @@ class WindowBuffer:
         self._flags.append(flag)
         if len(self._rows) < self.window_len:
             return None
-        x = np.asarray(self._rows, dtype=np.float64)
-        window = Window(self._t0, t, x, frozenset(f for f in self._flags if f))
+        rows = np.asarray(self._rows, dtype=np.float64)
+        flags = frozenset(f for f in self._flags if f)
+        w = self.width
+        if w is None:
+            window = Window(self._t0, t, rows, flags)
+        else:
+            window = Window(self._t0, t, np.ascontiguousarray(rows[:, :w]), flags, rows[:, w:])
         del self._rows[: self.hop_len]
         del self._flags[: self.hop_len]
         self._t0 += self.hop_len * self.dt
@@ -75,4 +87,4 @@ class WindowBuffer:
         self._flags.clear()
 
 
-__all__ = ["Grid", "Window", "WindowBuffer"]
+__all__ = ["AUX", "Grid", "Window", "WindowBuffer"]
