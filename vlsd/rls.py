@@ -220,6 +220,26 @@ class DrivelineModel:
             ax_s1=(yl[2] - yl[1]) / (x[2] - x[1]),
         )
 
+    def net_force_n(
+        self, speed_mps: np.ndarray, rpm: np.ndarray, torque_nm: np.ndarray
+    ) -> np.ndarray:
+        """F_traction - F_aero (N) from reported speed, engine speed and indicated torque
+        (arrays of one shape; the vectorised twin of `RlsMassEstimator._net_force_scalar`)."""
+        k = self
+        speed = np.asarray(speed_mps, dtype=np.float64)
+        rpm_a = np.asarray(rpm, dtype=np.float64)
+        t_net = np.asarray(torque_nm, dtype=np.float64) + np.interp(rpm_a, k.rpm, k.mot)
+        w = np.maximum(rpm_a, k.rpm_min) * RPM_TO_RADS
+        t_cl = t_net - k.aux_w / w
+        t_prop = np.where(t_cl > 0.0, t_cl * k.ratio * k.eta, t_cl * k.ratio / k.eta)
+        t_abs = np.abs(t_prop)
+        loss = np.where(
+            t_abs < k.ax_x1,
+            k.ax0 + k.ax_s0 * t_abs,
+            k.ax_y1 + k.ax_s1 * (t_abs - k.ax_x1),
+        )
+        return np.asarray((t_prop - loss) * k.gf_over_r - k.k_aero * speed * np.abs(speed))
+
 
 class RlsMassEstimator:
     """Scalar RLS with exponential forgetting for the mass, one sample (row) at a time.
@@ -298,22 +318,8 @@ class RlsMassEstimator:
     def net_force_n(
         self, speed_mps: np.ndarray, rpm: np.ndarray, torque_nm: np.ndarray
     ) -> np.ndarray:
-        """F_traction - F_aero (N) from reported speed, engine speed and indicated torque
-        (arrays of one shape; the vectorised twin of `_net_force_scalar`)."""
-        k = self.model
-        speed = np.asarray(speed_mps, dtype=np.float64)
-        rpm_a = np.asarray(rpm, dtype=np.float64)
-        t_net = np.asarray(torque_nm, dtype=np.float64) + np.interp(rpm_a, k.rpm, k.mot)
-        w = np.maximum(rpm_a, k.rpm_min) * RPM_TO_RADS
-        t_cl = t_net - k.aux_w / w
-        t_prop = np.where(t_cl > 0.0, t_cl * k.ratio * k.eta, t_cl * k.ratio / k.eta)
-        t_abs = np.abs(t_prop)
-        loss = np.where(
-            t_abs < k.ax_x1,
-            k.ax0 + k.ax_s0 * t_abs,
-            k.ax_y1 + k.ax_s1 * (t_abs - k.ax_x1),
-        )
-        return np.asarray((t_prop - loss) * k.gf_over_r - k.k_aero * speed * np.abs(speed))
+        """F_traction - F_aero (N): `DrivelineModel.net_force_n` of this truck and gear."""
+        return self.model.net_force_n(speed_mps, rpm, torque_nm)
 
     def _net_force_scalar(self, speed: float, rpm: float, torque_nm: float) -> float:
         k = self.model

@@ -1,0 +1,174 @@
+"""The trip fit (vlsd.tripfit) and how the aggregator publishes it (published_from)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vlsd.aggregate import ActivationRule, AggregateConfig, Aggregator
+from vlsd.pipeline.config import FEATURES, gear_rpm_per_mps
+from vlsd.tripfit import FitEstimate, TripFit, TripFitConfig, _Sums
+from vlsd.truck import REFERENCE_TRUCK
+
+DT = 0.1
+G = REFERENCE_TRUCK.gravity_mps2
+
+
+def _torque_for(fit: TripFit, force_n: np.ndarray, speed: np.ndarray, rpm: np.ndarray):
+    """Engine torque that gives `force_n` of net force (the driveline model inverted)."""
+    grid = np.linspace(-400.0, 2500.0, 5801)
+    out = np.empty_like(force_n)
+    for i, (f, v, n) in enumerate(zip(force_n, speed, rpm, strict=True)):
+        forces = fit.model.net_force_n(np.full_like(grid, v), np.full_like(grid, n), grid)
+        out[i] = np.interp(f, forces, grid)
+    return out
+
+
+def _drive(mass_kg, seconds=400, grade_pct=3.0, wind_force_n=0.0, offset=0.0, seed=0):
+    """Gated samples of a truck on rolling hills: rows in FEATURES order and (wheel slope,
+    accelerometer) — the balance of vlsd.tripfit exactly, plus sensor noise."""
+    rng = np.random.default_rng(seed)
+    fit = TripFit()
+    n = int(seconds / DT)
+    t = np.arange(n) * DT
+    a = 0.25 * np.sin(2 * np.pi * t / 37.0) + 0.1 * np.sin(2 * np.pi * t / 11.0)
+    speed = 22.0 + np.cumsum(a) * DT
+    sin_grade = grade_pct / 100.0 * np.sin(2 * np.pi * t / 45.0)
+    p = REFERENCE_TRUCK
+    rpm = speed * gear_rpm_per_mps(p.gear_ratios, p.final_drive, p.wheel_radius_m)[p.top_gear - 1]
+    mu = 0.006
+    force = fit.model.m_rot * a + mass_kg * (a + G * sin_grade + G * mu) + wind_force_n
+    torque = _torque_for(fit, force, speed, rpm)
+    x = np.zeros((n, len(FEATURES)))
+    x[:, FEATURES.index("speed_mps")] = speed
+    x[:, FEATURES.index("accel_mps2")] = a
+    x[:, FEATURES.index("engine_speed_rpm")] = rpm
+    x[:, FEATURES.index("engine_torque_nm")] = torque
+    x[:, FEATURES.index("pedal_pct")] = 50.0
+    aux = np.stack([a, a + G * sin_grade + offset + rng.normal(0.0, 0.05, n)], axis=1)
+    return t, x, aux
+
+
+def _feed(fit: TripFit, t, x, aux, window=100, hop=10):
+    for end in range(window, len(t) + 1, hop):
+        fit.add(float(t[end - 1]), x[end - window : end], aux[end - window : end], DT)
+
+
+def test_sums_recover_an_exact_line() -> None:
+    sums = _Sums()
+    for s in np.linspace(-0.5, 0.5, 50):
+        sums.add(s, s, 9000.0 * s + 700.0)
+    solved = sums.solve()
+    assert solved is not None
+    m, d, se = solved
+    assert m == pytest.approx(9000.0)
+    assert d == pytest.approx(700.0)
+    assert se == pytest.approx(0.0, abs=1e-3)
+
+
+def test_hills_wind_and_accelerometer_offset_move_only_the_intercept() -> None:
+    t, x, aux = _drive(9400.0, wind_force_n=800.0, offset=0.05)
+    fit = TripFit()
+    _feed(fit, t, x, aux)
+    est = fit.estimate()
+    assert est is not None and est.source == "accelerometer"
+    assert est.mass_kg == pytest.approx(9400.0, rel=0.01)
+    # the intercept holds wind, rolling resistance and the offset: 800 + m (g mu - offset)
+    assert est.intercept_n == pytest.approx(800.0 + 9400.0 * (G * 0.006 - 0.05), abs=150.0)
+    assert fit.publishable(est)
+
+
+def test_overlapping_windows_count_each_sample_once() -> None:
+    t, x, aux = _drive(8000.0, seconds=120)
+    whole, overlapped = TripFit(), TripFit()
+    whole.add(float(t[-1]), x, aux, DT)
+    _feed(overlapped, t, x, aux)
+    a, b = whole.estimate(), overlapped.estimate()
+    assert a is not None and b is not None
+    # the overlapped feed starts at the first window's end: same seconds, same sums
+    assert b.seconds == a.seconds
+    assert b.mass_kg == pytest.approx(a.mass_kg, rel=1e-9)
+
+
+def test_without_accelerometer_the_wheel_fit_is_used() -> None:
+    t, x, aux = _drive(8000.0, grade_pct=0.0)
+    aux[:, 1] = math.nan  # no VDC2 on this truck
+    fit = TripFit()
+    _feed(fit, t, x, aux)
+    est = fit.estimate()
+    assert est is not None and est.source == "wheel"
+    assert est.mass_kg == pytest.approx(8000.0, rel=0.02)
+
+
+def test_reset_forgets_the_load() -> None:
+    t, x, aux = _drive(8000.0, seconds=100)
+    fit = TripFit(config=TripFitConfig(min_seconds=20))
+    _feed(fit, t, x, aux)
+    assert fit.estimate() is not None
+    fit.reset()
+    assert fit.estimate() is None
+
+
+GOOD = np.tile([22.0, 0.3, 1400.0, 800.0, 60.0], (100, 1))
+
+
+def _fit(mass, se, seconds=100):
+    return FitEstimate(mass, se, seconds, "accelerometer", 0.0)
+
+
+def _network(agg: Aggregator, mass: float, n: int = 5) -> None:
+    for k in range(n):
+        agg.add_window(10.0 * k, mass + (-1) ** k * 5.0, GOOD)
+
+
+RULE = ActivationRule(min_mean_accel_mps2=-10.0)
+
+
+def test_fused_takes_the_network_only_where_the_fit_agrees() -> None:
+    agg = Aggregator(AggregateConfig(activation=RULE))
+    _network(agg, 9000.0)
+    assert agg.current().mass_kg is None  # no fit yet: the network alone is never published
+    agg.add_fit(_fit(9100.0, 250.0), publishable=False)  # agrees (within 2 sigma), not yet sure
+    p = agg.current()
+    assert (p.mass_kg, p.source) == (pytest.approx(9000.0, abs=10.0), "network")
+    agg.add_fit(_fit(10500.0, 300.0), publishable=False)  # contradicts: nothing new published
+    p = agg.current()
+    assert (p.state, p.source) == ("held", "network")
+    agg.add_fit(_fit(10500.0, 60.0), publishable=True)  # the fit, sure and contradicting
+    p = agg.current()
+    assert (p.mass_kg, p.source, p.state) == (10500.0, "fit", "converged")
+
+
+def test_fused_weighs_both_where_they_agree() -> None:
+    agg = Aggregator(AggregateConfig(activation=RULE))
+    _network(agg, 9000.0)
+    agg.add_fit(_fit(9060.0, 60.0), publishable=True)
+    p = agg.current()
+    assert p.source == "both"
+    assert 9000.0 < (p.mass_kg or 0.0) < 9060.0
+
+
+def test_published_from_network_and_fit_ignore_the_other() -> None:
+    net = Aggregator(AggregateConfig(activation=RULE, published_from="network"))
+    fit = Aggregator(AggregateConfig(activation=RULE, published_from="fit"))
+    for agg in (net, fit):
+        _network(agg, 9000.0)
+        agg.add_fit(_fit(10000.0, 50.0), publishable=True)
+    assert (net.current().mass_kg, net.current().source) == (pytest.approx(9000, abs=10), "network")
+    assert (fit.current().mass_kg, fit.current().source) == (10000.0, "fit")
+
+
+def test_fit_outside_the_bounds_is_refused_and_counted() -> None:
+    agg = Aggregator(AggregateConfig(activation=RULE, mass_bounds_kg=(6000.0, 12000.0)))
+    agg.add_fit(_fit(15000.0, 50.0), publishable=True)
+    assert agg.current().mass_kg is None
+    assert agg.refused["fit_out_of_bounds"] == 1
+
+
+def test_config_is_checked() -> None:
+    with pytest.raises(ValueError, match="published_from"):
+        AggregateConfig(published_from="lstm")
+    with pytest.raises(ValueError, match="max_se_pct"):
+        TripFitConfig(max_se_pct=0.0)
