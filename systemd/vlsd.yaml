@@ -102,6 +102,28 @@ aggregation:
     min_mean_pedal_pct: 0.0
     min_mean_accel_mps2: 0.15
     max_pedal_release_pct: 40.0
+    # Not a window whose accelerometer senses a grade beyond this (%; .inf: never refused) for
+    # a network trained on flat roads (the shipped ones); no accelerometer: not checked.
+    max_grade_pct: 0.5
+  # What the published mass comes from: network (the paper's: the windows' median), fit (the
+  # trip fit: force against the accelerometer over the whole trip, grade and steady wind kept
+  # out), or fused (the fit, and the network where the fit agrees with it).
+  published_from: fused
+  # fused: the network counts where it lies within agreement_sigmas of the fit's uncertainty
+  # (its standard error and fit_floor_pct of the mass), once that error is within
+  # agreement_max_se_pct; where both count, the network's own error is taken as at least
+  # network_floor_pct of the mass.
+  agreement_sigmas: 1.0
+  agreement_max_se_pct: 3.0
+  fit_floor_pct: 1.5
+  network_floor_pct: 0.5
+  # The trip fit is published when its standard error is within max_se_pct, after min_seconds
+  # of gated driving; the accelerometer's fit once it has min_accelerometer_share of the
+  # seconds (else the wheel speed's, grade not measured).
+  fit:
+    max_se_pct: 1.0
+    min_seconds: 20
+    min_accelerometer_share: 0.5
   # Distinct windows (ending min_separation_s apart) needed before a mass is published.
   min_windows: 3
   # Windows ending this many seconds apart count as distinct (10 s windows: 10 shares no sample).

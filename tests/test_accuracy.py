@@ -1,14 +1,18 @@
 """The shipped default model's accuracy, quickly: a few of the paper's manoeuvres at a low, a mid
 and a high mass of its range go through `vlsd replay --json` (pipeline -> model -> aggregation,
-the daemon's own path) and the published estimate must be within 2.5 % of the simulated mass.
+the daemon's own path). Published from the network's windows (`--published-from network`, the
+paper's way) the estimate must be within 2.5 % of the simulated mass; with the default rule
+(fused: the trip fit, and the network where the fit agrees) whatever is published must be too —
+40 s of pulls may be too little for the fit to confirm the network, and then nothing is.
 
-The same drive with the model's output shifted by +-2.5 % must fail that check at some mass, so
-the check is sharp enough to catch a model that is off by that much.
+The same drive with the model's output shifted by +-2.5 % must fail the network's check at some
+mass, so the check is sharp enough to catch a model that is off by that much.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -52,18 +56,33 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[float, Path]:
     return {m: write_candump(folder / f"pulls-{m:.0f}.log", pulls(m)) for m in MASSES_KG}
 
 
-def replayed_mass(log: Path, capsys: pytest.CaptureFixture[str]) -> float:
-    """The final published mass of `vlsd replay LOG --json` with the default model."""
+def replay_summary(
+    log: Path, capsys: pytest.CaptureFixture[str], rule: str = "network"
+) -> dict[str, object]:
+    """The summary line of `vlsd replay LOG --json` with the default model, published by `rule`."""
     capsys.readouterr()
-    assert main(["replay", str(log), "--json"]) == 0
+    assert main(["replay", str(log), "--json", "--published-from", rule]) == 0
     summary = json.loads(capsys.readouterr().out.splitlines()[-1])
     assert summary["summary"] is True
+    return summary
+
+
+def replayed_mass(log: Path, capsys: pytest.CaptureFixture[str]) -> float:
+    """The final published mass (the estimate must have converged)."""
+    summary = replay_summary(log, capsys)
     assert summary["state"] == "converged", summary["reason"]
-    return float(summary["mass_kg"])
+    return float(summary["mass_kg"])  # type: ignore[arg-type]
 
 
 def relative_errors(logs: dict[float, Path], capsys: pytest.CaptureFixture[str]) -> list[float]:
-    return [(replayed_mass(logs[m], capsys) - m) / m for m in MASSES_KG]
+    """Per mass, the published error; infinite where nothing converged (the default's trip
+    fit refuses a network that contradicts it: caught too)."""
+    errors = []
+    for m in MASSES_KG:
+        summary = replay_summary(logs[m], capsys)
+        mass = summary["mass_kg"] if summary["state"] == "converged" else None
+        errors.append(math.inf if mass is None else (float(mass) - m) / m)  # type: ignore[arg-type]
+    return errors
 
 
 @pytest.mark.parametrize("mass_kg", MASSES_KG)
@@ -72,6 +91,9 @@ def test_shipped_model_publishes_within_2_5_percent(
 ) -> None:
     published = replayed_mass(logs[mass_kg], capsys)
     assert abs(published - mass_kg) <= TOLERANCE * mass_kg, f"{published:.0f} kg"
+    default = replay_summary(logs[mass_kg], capsys, "fused")
+    if default["mass_kg"] is not None:
+        assert abs(float(default["mass_kg"]) - mass_kg) <= TOLERANCE * mass_kg  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("factor", [1.0 + TOLERANCE, 1.0 - TOLERANCE])

@@ -12,6 +12,13 @@ from vlsd.pipeline import FEATURES
 
 # The thresholds these synthetic windows were built around (the shipped default is derived from
 # the evaluation, bench/activation.py); the mechanics under test do not depend on them.
+
+
+def network_config(**settings: object) -> AggregateConfig:
+    """The paper's way: the network's windows alone (what these tests are about)."""
+    return AggregateConfig(published_from="network", **settings)  # type: ignore[arg-type]
+
+
 RULE = ActivationRule(min_mean_pedal_pct=30.0, min_mean_accel_mps2=0.05, max_pedal_release_pct=20.0)
 
 T = 100
@@ -69,7 +76,7 @@ def test_activation_refuses_a_wrong_shape() -> None:
 
 
 def test_rejections_are_counted_and_not_used() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE))
+    agg = Aggregator(network_config(activation=RULE))
     assert not agg.add_window(1.0, 9000.0, window(pedal_pct=0.0))
     assert not agg.add_window(2.0, 9000.0, window(pedal_pct=0.0))
     assert not agg.add_window(3.0, 9000.0, window(accel_mps2=0.0))
@@ -82,7 +89,7 @@ def test_rejections_are_counted_and_not_used() -> None:
 
 # -- convergence
 def test_not_available_until_three_distinct_windows() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, min_windows=3, min_separation_s=10.0))
+    agg = Aggregator(network_config(activation=RULE, min_windows=3, min_separation_s=10.0))
     assert agg.current().mass_kg is None
     assert agg.current().state == "no_estimate"
     rng = np.random.default_rng(1)
@@ -106,7 +113,7 @@ def test_not_available_until_three_distinct_windows() -> None:
 
 
 def test_overlapping_windows_alone_never_converge() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, min_windows=3, min_separation_s=10.0))
+    agg = Aggregator(network_config(activation=RULE, min_windows=3, min_separation_s=10.0))
     feed(agg, [9000.0] * 10, step_s=1.0)  # ten windows, all within one 19 s stretch
     assert agg.current().state == "converging"
     assert agg.current().mass_kg is None
@@ -114,19 +121,19 @@ def test_overlapping_windows_alone_never_converge() -> None:
 
 def test_wide_spread_is_not_published() -> None:
     masses = [8000.0, 10000.0, 9000.0, 8500.0, 9500.0] * 2  # robust sigma 740 kg, 8 % of 9000
-    agg = Aggregator(AggregateConfig(activation=RULE, max_spread_pct=2.0, min_separation_s=1.0))
+    agg = Aggregator(network_config(activation=RULE, max_spread_pct=2.0, min_separation_s=1.0))
     for k, mass in enumerate(masses):
         agg.add_window(float(k), mass, GOOD)
         assert agg.current().state == "converging" and agg.current().mass_kg is None
     assert agg.current().spread_kg is None
-    loose = Aggregator(AggregateConfig(activation=RULE, max_spread_pct=10.0, min_separation_s=1.0))
+    loose = Aggregator(network_config(activation=RULE, max_spread_pct=10.0, min_separation_s=1.0))
     feed(loose, masses)
     assert loose.current().state == "converged"
     assert loose.current().spread_kg == pytest.approx(1.4826 * 500.0)
 
 
 def test_median_ignores_a_minority_of_wild_windows() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, min_separation_s=1.0))
+    agg = Aggregator(network_config(activation=RULE, min_separation_s=1.0))
     feed(agg, [9000.0, 9010.0, 8990.0, 20000.0, 9005.0, 1000.0, 8995.0])
     p = agg.current()
     assert p.state == "converged"
@@ -135,7 +142,7 @@ def test_median_ignores_a_minority_of_wild_windows() -> None:
 
 
 def test_history_keeps_the_most_recent_windows() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, history=5, min_separation_s=1.0))
+    agg = Aggregator(network_config(activation=RULE, history=5, min_separation_s=1.0))
     feed(agg, [7000.0] * 10 + [9000.0] * 5)
     p = agg.current()
     assert p.mass_kg == pytest.approx(9000.0)
@@ -143,7 +150,7 @@ def test_history_keeps_the_most_recent_windows() -> None:
 
 
 def test_lost_convergence_holds_the_last_converged_value() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, history=6, min_separation_s=1.0))
+    agg = Aggregator(network_config(activation=RULE, history=6, min_separation_s=1.0))
     feed(agg, [9000.0] * 6)
     assert agg.current().state == "converged"
     feed(agg, [7000.0, 11000.0, 7000.0], t0_s=10.0)  # spread blows up: load changed unseen
@@ -154,7 +161,7 @@ def test_lost_convergence_holds_the_last_converged_value() -> None:
 
 # -- held values and new estimates
 def test_held_value_until_a_new_estimate_converges() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, min_separation_s=10.0), held_mass_kg=8000.0)
+    agg = Aggregator(network_config(activation=RULE, min_separation_s=10.0), held_mass_kg=8000.0)
     p = agg.current()
     assert (p.mass_kg, p.state, p.spread_kg) == (8000.0, "held", None)
     feed(agg, [10000.0] * 11)  # two distinct windows: not yet
@@ -171,12 +178,12 @@ def test_held_value_must_be_a_mass() -> None:
 
 
 def test_new_estimate_holds_what_was_published() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, min_separation_s=1.0))
+    agg = Aggregator(network_config(activation=RULE, min_separation_s=1.0))
     feed(agg, [9000.0] * 4)
     agg.new_estimate()
     p = agg.current()
     assert (p.state, p.mass_kg, p.windows_used) == ("held", 9000.0, 0)
-    agg2 = Aggregator(AggregateConfig(activation=RULE, min_separation_s=1.0))
+    agg2 = Aggregator(network_config(activation=RULE, min_separation_s=1.0))
     agg2.new_estimate()  # nothing published: nothing to hold
     assert agg2.current().state == "no_estimate"
 
@@ -187,7 +194,7 @@ def stand(agg: Aggregator, t0_s: float, seconds: float, parking_brake: float | N
 
 
 def test_loading_stop_starts_a_new_estimate() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, min_separation_s=1.0, loading_stop_s=60.0))
+    agg = Aggregator(network_config(activation=RULE, min_separation_s=1.0, loading_stop_s=60.0))
     feed(agg, [9000.0] * 5)
     stand(agg, 100.0, 61.0)
     assert agg.loading_stops == 1
@@ -202,7 +209,7 @@ def test_loading_stop_starts_a_new_estimate() -> None:
 
 
 def test_short_stops_and_stops_without_parking_brake_keep_the_estimate() -> None:
-    agg = Aggregator(AggregateConfig(activation=RULE, min_separation_s=1.0, loading_stop_s=60.0))
+    agg = Aggregator(network_config(activation=RULE, min_separation_s=1.0, loading_stop_s=60.0))
     feed(agg, [9000.0] * 5)
     stand(agg, 100.0, 50.0)  # traffic light, parking brake set: too short
     agg.observe(150.5, 10.0, 0.0)
@@ -225,7 +232,7 @@ def test_publishable_bounds_are_the_trained_and_the_trucks_range_with_a_margin()
 def test_an_estimate_outside_the_bounds_is_refused_and_counted() -> None:
     """Constant nonsense that passes the gate and converges below the curb mass (4,597 kg on
     a 6,800 kg truck) is not published."""
-    agg = Aggregator(AggregateConfig(mass_bounds_kg=(6120.0, 11880.0)))
+    agg = Aggregator(network_config(mass_bounds_kg=(6120.0, 11880.0)))
     feed(agg, [4597.0] * 12, step_s=5.0)
     assert agg.current().mass_kg is None
     assert agg.refused["estimate_out_of_bounds"] > 0
@@ -235,8 +242,8 @@ def test_an_estimate_outside_the_bounds_is_refused_and_counted() -> None:
 
 @pytest.mark.parametrize("held", [1e300, 4000.0])
 def test_a_held_value_outside_the_bounds_is_not_published(held: float) -> None:
-    agg = Aggregator(AggregateConfig(mass_bounds_kg=(6120.0, 11880.0)), held_mass_kg=held)
+    agg = Aggregator(network_config(mass_bounds_kg=(6120.0, 11880.0)), held_mass_kg=held)
     assert agg.current().mass_kg is None and agg.current().state == "no_estimate"
     assert agg.refused["held_out_of_bounds"] == 1
-    inside = Aggregator(AggregateConfig(mass_bounds_kg=(6120.0, 11880.0)), held_mass_kg=9000.0)
+    inside = Aggregator(network_config(mass_bounds_kg=(6120.0, 11880.0)), held_mass_kg=9000.0)
     assert inside.current().mass_kg == 9000.0

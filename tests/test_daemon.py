@@ -198,7 +198,10 @@ def test_converges_saves_state_and_a_restart_holds_it(
     model_path: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
     state = tmp_path / "state.json"
-    extra = {"aggregation": {"min_windows": 1}, "truck": {"reference_torque_nm": 1200}}
+    extra = {
+        "aggregation": {"min_windows": 1, "published_from": "network"},
+        "truck": {"reference_torque_nm": 1200},
+    }
     out = io.StringIO()
     caplog.set_level(logging.INFO, logger="vlsd.daemon")
     with Running(settings(model_path, state, channel(), **extra), out=out) as r:

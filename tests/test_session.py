@@ -20,9 +20,11 @@ from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import ManoeuvreRun, RunSpec
 
-# Thresholds the short simulated manoeuvres here meet (the shipped default asks for more).
+# Thresholds the short simulated manoeuvres here meet (the shipped default asks for more). The
+# tiny model's weights are random, so these tests publish from the network alone: the default
+# (fused) would rightly refuse a network the trip fit contradicts (tests/test_tripfit.py).
 RULE = ActivationRule(min_mean_pedal_pct=30.0, min_mean_accel_mps2=0.05, max_pedal_release_pct=20.0)
-CONFIG = AggregateConfig(activation=RULE, min_separation_s=10.0)
+CONFIG = AggregateConfig(activation=RULE, min_separation_s=10.0, published_from="network")
 
 
 def tiny_model(path: Path, config: PipelineConfig | None = None, **override: Any) -> Path:
@@ -81,7 +83,9 @@ def test_feed_gives_one_published_per_window(model_path: Path, drive: list[can.M
 def test_activation_rejections_reach_the_summary(
     model_path: Path, drive: list[can.Message]
 ) -> None:
-    strict = AggregateConfig(activation=ActivationRule(min_mean_pedal_pct=80.0))
+    strict = AggregateConfig(
+        activation=ActivationRule(min_mean_pedal_pct=80.0), published_from="network"
+    )
     session = Session.from_path(model_path, aggregate_config=strict)
     results = [r for msg in drive for r in session.feed(msg)]
     assert {e.reason for e, _ in results} == {"pedal_low"}

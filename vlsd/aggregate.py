@@ -43,13 +43,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vlsd.pipeline.config import FEATURES
+from vlsd.tripfit import FitEstimate, TripFitConfig
 
+GRAVITY_MPS2 = 9.81
 MAD_TO_SIGMA = 1.4826  # 1 / Phi^-1(3/4): MAD of a normal sample times this is its sigma
 
 _PEDAL = FEATURES.index("pedal_pct")
 _ACCEL = FEATURES.index("accel_mps2")
+_SPEED = FEATURES.index("speed_mps")
 
 STATES = ("no_estimate", "converging", "converged", "held")
+# What the published mass comes from: the network's windows (the paper's way), the trip fit
+# (vlsd.tripfit), or the fit with the network's median taken early where the two agree.
+PUBLISHED_FROM = ("network", "fit", "fused")
 MASS_MARGIN = 0.10  # the published range: the trained and the truck's mass range, +- 10 %
 
 
@@ -74,6 +80,9 @@ def mass_bounds(
 # The activation rule's per-window reasons, in the order of their VlsdMainRejection codes 9..12
 # (vlsd.publish); `ActivationRule.accepts` tests "invalid" first.
 ACTIVATION_REASONS = ("pedal_low", "accel_low", "pedal_released", "invalid")
+# A window on a grade (the accelerometer against the wheel speed's slope) for a network trained
+# on flat roads; VlsdMainRejection has no code left for it: 13, "other" (vlsd.publish).
+ON_GRADE = "on_grade"
 
 
 @dataclass(frozen=True)
@@ -92,19 +101,29 @@ class ActivationRule:
     min_mean_pedal_pct: float = 0.0
     min_mean_accel_mps2: float = 0.15
     max_pedal_release_pct: float = 40.0
+    # the grade the window's accelerometer senses beyond the wheel speed's slope, mean over the
+    # window, in %: a network trained on flat roads is not used beyond it (inf: never refused;
+    # no accelerometer: not checked). 0.5 % is 0.05 m/s2, above an accelerometer's offset.
+    max_grade_pct: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("min_mean_pedal_pct", "min_mean_accel_mps2", "max_pedal_release_pct"):
             value = getattr(self, name)
             if not math.isfinite(value):
                 raise ValueError(f"Expected a finite {name}, but got {value}.")
+        if not self.max_grade_pct > 0:  # NaN fails too
+            raise ValueError(f"Expected max_grade_pct > 0, but got {self.max_grade_pct}.")
         if self.max_pedal_release_pct < 0:
             raise ValueError(
                 f"Expected max_pedal_release_pct >= 0, but got {self.max_pedal_release_pct}."
             )
 
-    def accepts(self, x: np.ndarray) -> str | None:
-        """None if window `x` (T, F in FEATURES order) may be used, else the reason why not."""
+    def accepts(
+        self, x: np.ndarray, aux: np.ndarray | None = None, dt_s: float = 0.1
+    ) -> str | None:
+        """None if window `x` (T, F in FEATURES order, samples `dt_s` apart; `aux`: the
+        pipeline's accelerations, vlsd.pipeline.windows.AUX) may be used, else the reason why
+        not."""
         if x.ndim != 2 or x.shape[1] != len(FEATURES) or x.shape[0] < 1:
             raise ValueError(f"Expected a window of shape (T, {len(FEATURES)}), but got {x.shape}.")
         pedal = x[:, _PEDAL]
@@ -118,6 +137,15 @@ class ActivationRule:
         release = float(np.max(np.maximum.accumulate(pedal) - pedal))
         if release > self.max_pedal_release_pct:
             return "pedal_released"
+        if aux is not None and len(x) > 1 and math.isfinite(self.max_grade_pct):
+            # the window's mean acceleration is its change of speed over its length (no lag)
+            sensed = aux[1:, 1]
+            if np.all(np.isfinite(sensed)):
+                speed = x[:, _SPEED]
+                mean_accel = float(speed[-1] - speed[0]) / ((len(x) - 1) * dt_s)
+                grade_pct = 100.0 * (float(sensed.mean()) - mean_accel) / GRAVITY_MPS2
+                if abs(grade_pct) > self.max_grade_pct:
+                    return ON_GRADE
         return None
 
 
@@ -132,6 +160,18 @@ class AggregateConfig:
     min_separation_s: float = 4.0  # windows ending this far apart count as distinct
     # published only within these (kg); None: the session's default (`mass_bounds`)
     mass_bounds_kg: tuple[float, float] | None = None
+    published_from: str = "fused"  # one of PUBLISHED_FROM
+    fit: TripFitConfig = field(default_factory=TripFitConfig)
+    # "fused": the network's converged median is published where it lies within this many of
+    # the fit's uncertainty of the fit (its standard error and fit_floor_pct of the mass for
+    # what the fit's model misses: the engine's torque-map error, in root sum of squares), once
+    # the standard error is within agreement_max_se_pct
+    agreement_sigmas: float = 1.0
+    agreement_max_se_pct: float = 3.0
+    fit_floor_pct: float = 1.5
+    # "fused": where the two agree, the network's estimate counts with its spread and this
+    # share of the mass as its standard deviation, against the fit's standard error
+    network_floor_pct: float = 0.5
 
     def __post_init__(self) -> None:
         if self.min_windows < 1 or self.history < 1:
@@ -148,6 +188,20 @@ class AggregateConfig:
             )
         if self.min_separation_s < 0:
             raise ValueError(f"Expected min_separation_s >= 0, but got {self.min_separation_s}.")
+        if self.published_from not in PUBLISHED_FROM:
+            raise ValueError(
+                f"Expected published_from one of {', '.join(PUBLISHED_FROM)}, but got "
+                f"{self.published_from!r}."
+            )
+        for name in (
+            "agreement_sigmas",
+            "agreement_max_se_pct",
+            "fit_floor_pct",
+            "network_floor_pct",
+        ):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"Expected {name} >= 0, but got {value}.")
         bounds = self.mass_bounds_kg
         if bounds is not None and not (0 < bounds[0] <= bounds[1] < math.inf):
             raise ValueError(f"Expected mass bounds 0 < low <= high in kg, but got {bounds}.")
@@ -164,6 +218,9 @@ class Published:
     last_window_mass_kg: float | None  # the latest used window's own estimate
     t_s: float | None  # time of the latest window or observation
     distinct_windows: int = 0  # used windows ending >= min_separation_s apart
+    source: str | None = None  # what the mass comes from: network, fit, both (None: nothing)
+    fit_mass_kg: float | None = None  # the trip fit now, publishable or not
+    fit_se_kg: float | None = None
 
 
 class Aggregator:
@@ -193,15 +250,25 @@ class Aggregator:
         self._history: deque[tuple[float, float]] = deque(maxlen=self.config.history)
         self._used = 0
         self._last_mass_kg: float | None = None
-        self._converged_kg: float | None = None  # the last value that met the convergence rule
-        self._converged_spread_kg: float | None = None
+        # the last value that met the publishing rule: (mass, spread, source)
+        self._converged: tuple[float, float, str] | None = None
+        self._fit: FitEstimate | None = None
+        self._fit_ok = False  # the fit meets its own rule (TripFit.publishable)
 
     # -- input
-    def add_window(self, t_end_s: float, mass_kg: float, x: np.ndarray) -> bool:
-        """Offer one window and its estimate; True if the activation rule let it in."""
+    def add_window(
+        self,
+        t_end_s: float,
+        mass_kg: float,
+        x: np.ndarray,
+        aux: np.ndarray | None = None,
+        dt_s: float = 0.1,
+    ) -> bool:
+        """Offer one window and its estimate (`aux`, `dt_s`: ActivationRule.accepts); True if
+        the activation rule let it in."""
         self.windows_seen += 1
         self._t_s = t_end_s
-        reason = self.config.activation.accepts(x)
+        reason = self.config.activation.accepts(x, aux, dt_s)
         if reason is None and not math.isfinite(mass_kg):
             reason = "invalid"
         self.last_reason = reason
@@ -212,12 +279,60 @@ class Aggregator:
         self._used += 1
         self.windows_used_total += 1
         self._last_mass_kg = mass_kg
-        estimate, spread, distinct = self._combine()
-        if self._meets_rule(estimate, spread, distinct):
-            self._converged_kg, self._converged_spread_kg = estimate, spread
-        elif self._converges(estimate, spread, distinct):
-            self.refused["estimate_out_of_bounds"] += 1
+        if self.config.published_from != "fit":
+            estimate, spread, distinct = self._combine()
+            if self._converges(estimate, spread, distinct) and not self._within(estimate or 0.0):
+                self.refused["estimate_out_of_bounds"] += 1
+        self._note_rule()
         return True
+
+    def add_fit(self, fit: FitEstimate | None, publishable: bool) -> None:
+        """The trip fit after the latest window (vlsd.tripfit) and whether it meets its rule."""
+        self._fit, self._fit_ok = fit, publishable
+        if (
+            publishable
+            and fit is not None
+            and self.config.published_from != "network"
+            and not self._within(fit.mass_kg)
+        ):
+            self.refused["fit_out_of_bounds"] += 1
+        self._note_rule()
+
+    def _note_rule(self) -> None:
+        now = self._rule()
+        if now is not None:
+            self._converged = now
+
+    def _rule(self) -> tuple[float, float, str] | None:
+        """(mass, spread, source) if something is publishable now, else None."""
+        cfg = self.config
+        mode = cfg.published_from
+        fit = self._fit
+        fit_ok = fit is not None and self._fit_ok and self._within(fit.mass_kg)
+        if mode == "fit" or (mode == "fused" and fit is None):
+            return (fit.mass_kg, fit.se_kg, "fit") if fit is not None and fit_ok else None
+        estimate, spread, distinct = self._combine()
+        net_ok = self._meets_rule(estimate, spread, distinct)
+        if mode == "network":
+            return (estimate, spread, "network") if net_ok else None  # type: ignore[return-value]
+        assert fit is not None
+        agree = (
+            net_ok
+            and fit.seconds >= cfg.fit.min_seconds
+            and fit.se_pct <= cfg.agreement_max_se_pct
+            and abs((estimate or 0.0) - fit.mass_kg)
+            <= cfg.agreement_sigmas * math.hypot(fit.se_kg, cfg.fit_floor_pct / 100 * fit.mass_kg)
+        )
+        if not agree:  # the network where the fit does not contradict it, or the fit alone
+            return (fit.mass_kg, fit.se_kg, "fit") if fit_ok else None
+        assert estimate is not None and spread is not None
+        if not fit_ok:
+            return estimate, spread, "network"
+        # both, weighted by their variances; the network's has a floor (its model error)
+        var_n = spread**2 + (cfg.network_floor_pct / 100.0 * estimate) ** 2
+        var_f = fit.se_kg**2
+        w = var_f / (var_n + var_f)
+        return w * estimate + (1 - w) * fit.mass_kg, math.sqrt(var_n * w), "both"
 
     def _within(self, mass_kg: float) -> bool:
         bounds = self.config.mass_bounds_kg
@@ -284,16 +399,21 @@ class Aggregator:
         return self._converges(estimate, spread, distinct) and self._within(float(estimate or 0))
 
     def current(self) -> Published:
-        estimate, spread, distinct = self._combine()
-        mass_kg, spread_kg = None, None
-        if self._meets_rule(estimate, spread, distinct):
-            state, mass_kg, spread_kg = "converged", estimate, spread
-        elif self._converged_kg is not None:  # was converged; the spread has grown since
-            state, mass_kg, spread_kg = "held", self._converged_kg, self._converged_spread_kg
+        _, _, distinct = self._combine()
+        mass_kg, spread_kg, source = None, None, None
+        now = self._rule()
+        if now is not None:
+            state = "converged"
+            mass_kg, spread_kg, source = now
+        elif self._converged is not None:  # was converged; no longer meets the rule
+            state = "held"
+            mass_kg, spread_kg, source = self._converged
         elif self.held_mass_kg is not None:
             state, mass_kg = "held", self.held_mass_kg
         else:
-            state = "converging" if self._used else "no_estimate"
+            fitting = self._fit is not None and self.config.published_from != "network"
+            state = "converging" if self._used or fitting else "no_estimate"
+        fit = self._fit
         return Published(
             mass_kg=mass_kg,
             spread_kg=spread_kg,
@@ -302,12 +422,17 @@ class Aggregator:
             last_window_mass_kg=self._last_mass_kg,
             t_s=self._t_s,
             distinct_windows=distinct,
+            source=source,
+            fit_mass_kg=fit.mass_kg if fit is not None else None,
+            fit_se_kg=fit.se_kg if fit is not None else None,
         )
 
 
 __all__ = [
     "ACTIVATION_REASONS",
+    "PUBLISHED_FROM",
     "MASS_MARGIN",
+    "ON_GRADE",
     "ActivationRule",
     "AggregateConfig",
     "Aggregator",

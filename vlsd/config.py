@@ -20,7 +20,7 @@ from typing import Any
 import can
 import yaml
 
-from vlsd.aggregate import ActivationRule, AggregateConfig
+from vlsd.aggregate import PUBLISHED_FROM, ActivationRule, AggregateConfig
 from vlsd.errors import ConfigError
 from vlsd.j1939.name import SETTABLE_FIELDS, Name
 from vlsd.models import shipped
@@ -32,6 +32,7 @@ from vlsd.pipeline.config import (
     gear_rpm_per_mps,
 )
 from vlsd.pipeline.signals import SOURCE_GROUPS, SOURCE_SIGNALS
+from vlsd.tripfit import TripFitConfig
 
 DEFAULT_STATE_FILE = "/var/lib/vlsd/state.json"
 MAX_CONFIG_BYTES = 256 * 1024  # a configuration is a few kilobytes (systemd/vlsd.yaml: about 4)
@@ -430,10 +431,29 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
         max_pedal_release_pct=a.real(
             "max_pedal_release_pct", d_a.max_pedal_release_pct, 0.0, 100.0
         ),
+        max_grade_pct=a.real("max_grade_pct", d_a.max_grade_pct, 0.0, math.inf, lo_open=True),
     )
     a.done()
+    f = sec.section("fit")
+    d_f = d.fit
+    fit = TripFitConfig(
+        max_se_pct=f.real("max_se_pct", d_f.max_se_pct, 0.0, 100.0, lo_open=True),
+        min_seconds=f.integer("min_seconds", d_f.min_seconds, 3, 100_000),
+        min_accelerometer_share=f.real(
+            "min_accelerometer_share", d_f.min_accelerometer_share, 0.0, 1.0
+        ),
+    )
+    f.done()
     values: dict[str, Any] = {
         "activation": activation,
+        "published_from": sec.string("published_from", d.published_from, PUBLISHED_FROM),
+        "fit": fit,
+        "agreement_sigmas": sec.real("agreement_sigmas", d.agreement_sigmas, 0.0, 100.0),
+        "agreement_max_se_pct": sec.real(
+            "agreement_max_se_pct", d.agreement_max_se_pct, 0.0, 100.0
+        ),
+        "fit_floor_pct": sec.real("fit_floor_pct", d.fit_floor_pct, 0.0, 100.0),
+        "network_floor_pct": sec.real("network_floor_pct", d.network_floor_pct, 0.0, 100.0),
         "min_windows": sec.integer("min_windows", d.min_windows, 1, 1000),
         "max_spread_pct": sec.real("max_spread_pct", d.max_spread_pct, 0.0, 100.0, lo_open=True),
         "history": sec.integer("history", d.history, 1, 10_000),

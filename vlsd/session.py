@@ -7,6 +7,7 @@ have published it: pipeline (decode, resample, gate, windows) -> model -> aggreg
 from __future__ import annotations
 
 import json
+import math
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -23,6 +24,8 @@ from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, usable_time
 from vlsd.pipeline.reasons import explain_conditions
 from vlsd.pipeline.signals import SignalReport
+from vlsd.tripfit import TripFit
+from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
 POWER_CYCLE_GAP_S = 60.0  # no frame this long: the truck was switched off (a power cycle)
 
@@ -146,6 +149,13 @@ def model_mass_bounds(model: LstmModel) -> tuple[float, float] | None:
         return None
 
 
+def trained_on_flat_roads(model: LstmModel) -> bool:
+    """Whether the model's training runs were all on the flat (vlsd.dataset.CONDITIONS)."""
+    dataset = model.metadata.get("dataset")
+    conditions = dataset.get("conditions", "flat") if isinstance(dataset, Mapping) else "flat"
+    return conditions == "flat"
+
+
 class Session:
     """Feed it messages (`feed`), read it back (`current`, `stats`)."""
 
@@ -156,6 +166,7 @@ class Session:
         aggregate_config: AggregateConfig | None = None,
         held_mass_kg: float | None = None,
         calibration: Calibration | None = None,
+        truck: TruckParams = REFERENCE_TRUCK,
     ) -> None:
         config = pipeline_config or PipelineConfig()
         check_model(model, config.spec())  # again after from_path: cheap, and Session(model) too
@@ -164,9 +175,14 @@ class Session:
         self.config = config
         self._pipeline = Pipeline(config)
         aggregate = aggregate_config or AggregateConfig()
+        if not trained_on_flat_roads(model):  # it knows grades: no window refused for one
+            activation = replace(aggregate.activation, max_grade_pct=math.inf)
+            aggregate = replace(aggregate, activation=activation)
         if aggregate.mass_bounds_kg is None:
             aggregate = replace(aggregate, mass_bounds_kg=model_mass_bounds(model))
         self._aggregator = Aggregator(aggregate, held_mass_kg)
+        # the trip fit reads every gated sample of the windows, used by the network or not
+        self._fit = TripFit(truck, aggregate.fit, calibration)
         self._messages = 0
         self._not_fed: Counter[str] = Counter()  # error frames, 11-bit or remote frames
         self._observe_dt = 1.0 / config.sample_rate_hz
@@ -181,12 +197,13 @@ class Session:
         aggregate_config: AggregateConfig | None = None,
         held_mass_kg: float | None = None,
         calibration: Calibration | None = None,
+        truck: TruckParams = REFERENCE_TRUCK,
     ) -> Session:
         """Load the model file, refusing it if it does not fit the pipeline."""
         config = pipeline_config or PipelineConfig()
         model = load_model(str(path))
         check_model(model, config.spec(), f"model {path}")
-        return cls(model, config, aggregate_config, held_mass_kg, calibration)
+        return cls(model, config, aggregate_config, held_mass_kg, calibration, truck)
 
     def feed(self, msg: can.Message) -> list[tuple[WindowEstimate, Published]]:
         """One message; per window the pipeline completed with it (usually none), that window's
@@ -205,7 +222,12 @@ class Session:
         windows = self._pipeline.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data))
         out: list[tuple[WindowEstimate, Published]] = []
         agg = self._aggregator
+        fit = self._fit
         for window in windows:
+            if window.aux is not None:
+                fit.add(window.t_end_s, window.x, window.aux, self._observe_dt)
+                fitted = fit.estimate()
+                agg.add_fit(fitted, fit.publishable(fitted))
             try:
                 if self.calibration is None:
                     mass_kg = self.model.predict_one(window.x)
@@ -213,7 +235,7 @@ class Session:
                     mass_kg = self.calibration.estimate(self.model, window.x)
             except ValueError:  # non-finite features: the aggregator refuses it as invalid
                 mass_kg = float("nan")
-            used = agg.add_window(window.t_end_s, mass_kg, window.x)
+            used = agg.add_window(window.t_end_s, mass_kg, window.x, window.aux, self._observe_dt)
             reason = None if used else agg.last_reason
             estimate = WindowEstimate(window.t_start_s, window.t_end_s, mass_kg, reason)
             out.append((estimate, agg.current()))
@@ -237,6 +259,7 @@ class Session:
     def _new_load(self) -> None:
         """A loading stop or a power cycle: the load may have changed."""
         self._pipeline.new_load()
+        self._fit.reset()
 
     def current(self) -> Published:
         return self._aggregator.current()
