@@ -59,8 +59,14 @@ def ray_session() -> Iterator[None]:
         ray.shutdown()
 
 
+# The simulated day's trips are 1-5 km: too short for the trip fit to confirm the network under
+# the default rule (fused), which then leaves trips without a mass; these tests are about the
+# batch, so they publish from the network, fleet and replay alike.
+RULE = ["--published-from", "network"]
+
+
 def fleet_replay(*args: str) -> int:
-    return main(["fleet", "replay", *args, "--no-progress"])
+    return main(["fleet", "replay", *args, *RULE, "--no-progress"])
 
 
 def table(path: Path) -> list[dict[str, Any]]:
@@ -70,7 +76,7 @@ def table(path: Path) -> list[dict[str, Any]]:
 
 def replay_final_mass(log: Path, capsys: pytest.CaptureFixture[str]) -> float | None:
     capsys.readouterr()
-    assert main(["replay", str(log), "--json"]) == 0
+    assert main(["replay", str(log), "--json", *RULE]) == 0
     summary = json.loads(capsys.readouterr().out.splitlines()[-1])
     assert summary["summary"] is True
     return summary["mass_kg"]  # type: ignore[no-any-return]

@@ -60,7 +60,7 @@ def json_lines(text: str) -> list[dict[str, Any]]:
 def test_json_contract_from_the_command_line(files: dict[str, Path]) -> None:
     result = subprocess.run(
         [sys.executable, "-m", "vlsd", "replay", str(files["log"]), "--json"]
-        + ["--model", str(files["model"])],
+        + ["--model", str(files["model"]), "--published-from", "network"],
         capture_output=True,
         text=True,
         timeout=60,
@@ -97,7 +97,9 @@ def test_every_format_replays_the_same(
 
 
 def test_text_report(files: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
-    code, out, err = replay(capsys, str(files["log"]), "--model", str(files["model"]))
+    code, out, err = replay(
+        capsys, str(files["log"]), "--model", str(files["model"]), "--published-from", "network"
+    )
     assert code == 0
     lines = out.splitlines()
     assert sum(" window " in line for line in lines) == 21

@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from vlsd.aggregate import PUBLISHED_FROM, AggregateConfig
 from vlsd.dataset import road_and_wind_spec
 from vlsd.model.runtime import LstmModel
 from vlsd.pipeline import Pipeline, PipelineConfig
@@ -147,8 +148,14 @@ def condition_cycle(
     wanted = {key: {round(w.start_s * rate[key]): w.name for w in TEST_WINDOWS} for key in configs}
     found: dict[str, dict[str, TestWindow]] = {key: {} for key in configs}
     sessions = {
-        name: Session(m, PipelineConfig.for_model(m.metadata))
+        published_name(name, mode): Session(
+            m,
+            PipelineConfig.for_model(m.metadata),
+            AggregateConfig(published_from=mode),
+            truck=truck.params if truck is not None else REFERENCE_TRUCK,
+        )
         for name, m in (published or {}).items()
+        for mode in PUBLISHED_FROM
     }
     runs = {name: PublishedRun(mass_kg, None, None, None, None) for name in sessions}
     for t_s, can_id, data in run.frames():
@@ -172,6 +179,12 @@ def condition_cycle(
             for tw in TEST_WINDOWS
         ]
     return result
+
+
+def published_name(model: str, mode: str) -> str:
+    """The name of a model's published estimate under one publishing rule (vlsd.aggregate):
+    the model's own for the default rule, "N4 network" and the like for the others."""
+    return model if mode == AggregateConfig().published_from else f"{model} {mode}"
 
 
 def _note(run: PublishedRun, session: Session, mass_kg: float | None, t_s: float) -> None:
@@ -375,7 +388,8 @@ def published_summary(
     """Per model, over the masses of its range: the worst published error after the first value,
     how many cycles never published, and the latest first estimate (cycle time and gated s)."""
     out: dict[str, Any] = {}
-    for name in models:
+    names = [published_name(model, mode) for model in models for mode in PUBLISHED_FROM]
+    for name in names:
         runs = [c.published[name] for c in cycles if name in c.published]
         done = [r for r in runs if r.first_s is not None]
         out[name] = {

@@ -54,6 +54,22 @@ def _percent(n: int, total: int) -> str:
     return "<1 %" if 0 < share < 0.5 else f"{share:.0f} %"
 
 
+def _source_text(published: Published) -> str:
+    names = {"network": "the network", "fit": "the trip fit", "both": "network and trip fit"}
+    return f", by {names[published.source]}" if published.source in names else ""
+
+
+def _fit_text(published: Published) -> str:
+    """The trip fit where it is not published (vlsd.tripfit): how far it has got."""
+    m, se = published.fit_mass_kg, published.fit_se_kg
+    if m is None or se is None or m <= 0:
+        return ""
+    return (
+        f"; trip fit {m:.0f} kg +- {100 * se / m:.1f} % (not yet sure enough, or the network "
+        "and it disagree)"
+    )
+
+
 def explain(stats: SessionStats, config: PipelineConfig, frames: int | None = None) -> str:
     """A sentence on why there is, or is not, an estimate (`frames`: read from the file, when
     it differs from the J1939 frames the session took)."""
@@ -64,14 +80,14 @@ def explain(stats: SessionStats, config: PipelineConfig, frames: int | None = No
         return (
             f"estimate {published.state}: {published.mass_kg:.0f} kg{spread_text} "
             f"from {published.windows_used} windows "
-            f"({published.distinct_windows} distinct)"
+            f"({published.distinct_windows} distinct){_source_text(published)}"
         )
     if (stats.frames if frames is None else frames) == 0:
         return "no estimate: the log holds no frames"
     if stats.windows_used:
         return (
             f"no estimate: {stats.windows_used} windows used "
-            f"({published.distinct_windows} distinct), not yet converged"
+            f"({published.distinct_windows} distinct), not yet converged{_fit_text(published)}"
         )
     if stats.windows:
         return (

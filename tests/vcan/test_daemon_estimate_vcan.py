@@ -98,6 +98,13 @@ def tolerance(model: ModelChoice) -> float:
     return SHIPPED_TOLERANCE if model.shipped else STAND_IN_TOLERANCE
 
 
+# The manoeuvres here (a minute of pulls) are too little for the trip fit to confirm the network
+# (vlsd.tripfit; the default rule then publishes nothing): these tests are about the daemon on a
+# real bus, so they publish from the network, the daemon and replay alike.
+PUBLISHED_FROM = "network"
+AGGREGATION = {"aggregation": {"published_from": PUBLISHED_FROM}}
+
+
 def manoeuvre_args(speed_kmh: float, seed: int) -> list[str]:
     return shared_manoeuvre_args(MASS_KG, speed_kmh, seed)
 
@@ -105,6 +112,7 @@ def manoeuvre_args(speed_kmh: float, seed: int) -> list[str]:
 def replay(log: Path, model: ModelChoice) -> list[dict[str, object]]:
     """`vlsd replay LOG --json` (the offline contract): window records, then the summary."""
     args = [VLSD, "replay", str(log), "--json", "--accel-source", model.accel_source]
+    args += ["--published-from", PUBLISHED_FROM]
     if not model.shipped:
         args += ["--model", str(model.path)]
     out = run_tool(args, timeout_s=120.0).stdout
@@ -141,7 +149,9 @@ class Converged:
 def converged(tmp_path_factory: pytest.TempPathFactory, model: ModelChoice) -> Iterator[Converged]:
     workdir = tmp_path_factory.mktemp("converge")
     state = workdir / "state.json"
-    config = daemon_config(state, model.config_value, accel_source=model.config_accel_source)
+    config = daemon_config(
+        state, model.config_value, accel_source=model.config_accel_source, **AGGREGATION
+    )
     sim_frames = 0
     with TimedCandump() as dump, DaemonProcess(config, workdir) as daemon:
         for speed_kmh, seed in MANOEUVRES:
@@ -236,7 +246,9 @@ def test_sigterm_saves_the_estimate_and_a_restart_holds_it(
     assert abs(state["mass_kg"] - final_cvw) <= CVW_KG_PER_BIT / 2
 
     m = converged.model
-    config = daemon_config(converged.state_file, m.config_value, accel_source=m.config_accel_source)
+    config = daemon_config(
+        converged.state_file, m.config_value, accel_source=m.config_accel_source, **AGGREGATION
+    )
     with TimedCandump() as dump, DaemonProcess(config, converged.workdir, label="restart") as d:
         frames = dump.wait_until(lambda fs: len(of_pgn(fs, PGN_CVW)) >= 2, timeout_s=10.0)
         assert d.stop() == 0
@@ -274,7 +286,9 @@ def test_canplayer_replay_matches_the_offline_replay(
     offline = records[-1]["mass_kg"]
     assert isinstance(offline, float), records[-1]
 
-    config = daemon_config(None, model.config_value, accel_source=model.config_accel_source)
+    config = daemon_config(
+        None, model.config_value, accel_source=model.config_accel_source, **AGGREGATION
+    )
     duration_s = len(MANOEUVRES) * (MANOEUVRE_S + GAP_S)
     with TimedCandump() as dump, DaemonProcess(config, tmp_path) as daemon:
         can_utils.run("canplayer", "-I", str(log), "vcan0=can0", timeout_s=duration_s + 30)
@@ -296,7 +310,9 @@ def test_canplayer_replay_matches_the_offline_replay(
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get(CYCLE_ENV) != "1", reason=f"{CYCLE_ENV}=1 runs it (27 min)")
 def test_cycle_converges_in_real_time(tmp_path: Path, model: ModelChoice) -> None:
-    config = daemon_config(None, model.config_value, accel_source=model.config_accel_source)
+    config = daemon_config(
+        None, model.config_value, accel_source=model.config_accel_source, **AGGREGATION
+    )
     args = [VLSD, "simulate", "cycle", "--mass-kg", f"{MASS_KG:g}", "--seed", "1"]
     args += ["--interface", "socketcan", "--channel", VCAN_CHANNEL, "--rate", "1"]
     with TimedCandump() as dump, DaemonProcess(config, tmp_path) as daemon:

@@ -104,7 +104,9 @@ class _Trips:
 def bulk_log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
     """`log_trips` on the bulk path: the same rows."""
     try:
-        session = cast(BulkSession, BulkSession.from_path(job.model_path, job.config))
+        session = cast(
+            BulkSession, BulkSession.from_path(job.model_path, job.config, job.aggregate)
+        )
         frames, _ = read_frames(path, Counter())
         watch = _Watch(session)
         t = frames.t

@@ -15,6 +15,7 @@ import importlib.util
 import time
 from typing import Any
 
+from vlsd.aggregate import PUBLISHED_FROM
 from vlsd.cli import COMMANDS, chosen_model
 from vlsd.errors import UsageError, check_writable
 from vlsd.truck import REFERENCE_TRUCK
@@ -60,6 +61,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         help="bulk: each log read and decoded whole, as arrays (the same rows, faster); stream: "
         "frame by frame, as vlsd replay (default: bulk)",
     )
+    r.add_argument(
+        "--published-from",
+        choices=PUBLISHED_FROM,
+        default=None,
+        help="what the published mass comes from, as vlsd replay (default: fused)",
+    )
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_do_replay)
 
@@ -74,7 +81,8 @@ def _workers(text: str) -> int:
     return n
 
 
-def _job(model: str | None) -> Any:
+def _job(model: str | None, published_from: str | None = None) -> Any:
+    from vlsd.aggregate import AggregateConfig
     from vlsd.fleet.trips import FleetJob
     from vlsd.model.file import read_metadata
     from vlsd.pipeline.config import PipelineConfig
@@ -84,7 +92,8 @@ def _job(model: str | None) -> Any:
         config = PipelineConfig.for_model(read_metadata(path), reference_torque_nm=None)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    return FleetJob(path, config)
+    aggregate = None if published_from is None else AggregateConfig(published_from=published_from)
+    return FleetJob(path, config, aggregate)
 
 
 def _task(reader: str) -> Any:
@@ -124,7 +133,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     if not logs:
         raise UsageError(f"expected logs, but {' '.join(args.paths)} names none")
     masses = Masses(args.masses)
-    job = _job(args.model)
+    job = _job(args.model, args.published_from)
     rows = read_table(args.output)
     done = {r["log_sha256"] for r in rows if r.get("log_sha256")}
     digests: dict[str, str | None] = {}

@@ -23,7 +23,7 @@ from typing import Any
 import can
 
 from vlsd import models
-from vlsd.aggregate import Published
+from vlsd.aggregate import PUBLISHED_FROM, AggregateConfig, Published
 from vlsd.calibration import calibration_for
 from vlsd.cli import add_command, add_truck_option, chosen_model, require_extra
 from vlsd.errors import UsageError, check_writable
@@ -87,6 +87,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "only, e.g. speed_mps=0x00; repeatable",
     )
     p.add_argument("--gearbox", choices=GEARBOXES, help="the gate's driveline rule (auto)")
+    p.add_argument(
+        "--published-from",
+        choices=PUBLISHED_FROM,
+        default=AggregateConfig().published_from,
+        help="what the published mass comes from: the network's windows, the trip fit, or "
+        "the fit with the network where they agree (vlsd.aggregate)",
+    )
     p.set_defaults(func=_do_replay)
 
 
@@ -162,7 +169,10 @@ def _do_replay(args: argparse.Namespace) -> int:
             config = PipelineConfig.for_model(metadata, **overrides)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        session = Session.from_path(model_path, config, calibration=calibration)
+        aggregate = AggregateConfig(published_from=args.published_from)
+        session = Session.from_path(
+            model_path, config, aggregate, calibration=calibration, truck=profile.params
+        )
         report = Replay(args.file, fmt, config)
         bus = None
         if args.send:

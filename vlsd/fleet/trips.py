@@ -34,7 +34,7 @@ from typing import Any
 
 import can
 
-from vlsd.aggregate import Published
+from vlsd.aggregate import AggregateConfig, Published
 from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import PGN_ADDRESS_CLAIMED, PGN_TP_CM, PGN_TP_DT
 from vlsd.j1939.tp import BamReassembler
@@ -58,6 +58,7 @@ class FleetJob:
 
     model_path: str
     config: PipelineConfig
+    aggregate: AggregateConfig | None = None  # None: the daemon's default
 
 
 def name_label(name: int) -> str:
@@ -241,7 +242,7 @@ def log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
     """The trip rows of one log (the columns of `vlsd.fleet.table` that a log decides); one
     failed row when it cannot be read."""
     try:
-        session = Session.from_path(job.model_path, job.config)
+        session = Session.from_path(job.model_path, job.config, job.aggregate)
         report = Replay.of(path, job.config)
         watch = _Watch(session)
         for estimate, published in replay_log(report, session, watch.through):

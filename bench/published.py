@@ -1,0 +1,119 @@
+"""The published estimate under several publishing rules, on the tailored WLTC under road and
+wind conditions: how the defaults of `vlsd.aggregate.AggregateConfig` (published_from, the trip
+fit's thresholds, the grade rule) were chosen, on seeds the evaluation does not use.
+
+    .venv/bin/python bench/published.py --seed 12 --masses 6800,8400,10000 -o /tmp/published.json
+
+prints, per rule and condition, the worst |error| % after the first published value over the
+masses and (in brackets) the latest first estimate in seconds of gated driving; "none k" when k
+cycles never published. `vlsd evaluate --conditions` then judges the chosen defaults on its own
+seed (0) at the 21 masses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import replace
+from multiprocessing import Pool
+from typing import Any
+
+from vlsd.aggregate import ActivationRule, AggregateConfig
+from vlsd.dataset import road_and_wind_spec
+from vlsd.evaluate import CONDITIONS, ROAD_SEED_OFFSET, Condition, PublishedRun, _note
+from vlsd.model import load_model
+from vlsd.models import shipped
+from vlsd.pipeline import PipelineConfig
+from vlsd.session import Session
+from vlsd.sim.output import to_message
+from vlsd.sim.scenario import CycleRun
+
+DEFAULT = AggregateConfig()
+RULES: Mapping[str, AggregateConfig] = {
+    "fused (default)": DEFAULT,
+    "fused, no grade rule": replace(
+        DEFAULT, activation=replace(DEFAULT.activation, max_grade_pct=math.inf)
+    ),
+    "fused, 2 sigmas": replace(DEFAULT, agreement_sigmas=2.0),
+    "fused, 2 sigmas, fit floor 3 %": replace(DEFAULT, agreement_sigmas=2.0, fit_floor_pct=3.0),
+    "fit": replace(DEFAULT, published_from="fit"),
+    "network": replace(DEFAULT, published_from="network"),
+    "network, no grade rule (the paper's)": AggregateConfig(
+        published_from="network", activation=ActivationRule(max_grade_pct=math.inf)
+    ),
+}
+
+
+def one_cycle(args: tuple[str, float, str, int]) -> tuple[str, float, dict[str, Any]]:
+    model_path, mass, condition, seed = args
+    model = load_model(model_path)
+    road_seed = seed + ROAD_SEED_OFFSET
+    road, wind = Condition(condition).specs(road_seed)
+    spec = road_and_wind_spec(mass, seed, road, wind, road_seed)
+    config = PipelineConfig.for_model(model.metadata)
+    sessions = {name: Session(model, config, rule) for name, rule in RULES.items()}
+    runs = {name: PublishedRun(mass, None, None, None, None) for name in sessions}
+    for frame in CycleRun(spec).frames():
+        msg = to_message(frame)
+        for name, session in sessions.items():
+            for _window, published in session.feed(msg):
+                _note(runs[name], session, published.mass_kg, frame[0] - spec.start_s)
+    return condition, mass, {n: [r.worst_pct, r.first_gated_s, r.final_kg] for n, r in runs.items()}
+
+
+def summary(results: list[tuple[str, float, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for name in RULES:
+        per: dict[str, Any] = {}
+        for condition, _mass, runs in results:
+            worst, first, _final = runs[name]
+            cell = per.setdefault(condition, {"worst_pct": 0.0, "latest_first_s": 0.0, "none": 0})
+            if worst is None:
+                cell["none"] += 1
+            else:
+                cell["worst_pct"] = max(cell["worst_pct"], worst)
+                cell["latest_first_s"] = max(cell["latest_first_s"], first)
+        out[name] = per
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", default=str(shipped()))
+    ap.add_argument("--conditions", default=",".join(CONDITIONS))
+    ap.add_argument("--masses", default="6800,8400,10000")
+    ap.add_argument("--seed", type=int, default=12, help="cycle k's seed: seed * 1000 + k")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("-o", "--output", default="published-rules.json")
+    args = ap.parse_args()
+    masses = [float(m) for m in args.masses.split(",")]
+    conditions = args.conditions.split(",")
+    jobs = [
+        (args.model, m, c, args.seed * 1000 + k) for c in conditions for k, m in enumerate(masses)
+    ]
+    t0 = time.time()
+    with Pool(args.workers) as pool:
+        results = list(pool.imap_unordered(one_cycle, jobs))
+    table = summary(results)
+    print(f"{len(jobs)} cycles in {time.time() - t0:.0f} s; worst |error| % (latest first, s)")
+    print("| rule | " + " | ".join(conditions) + " |")
+    print("|---" * (len(conditions) + 1) + "|")
+    for name, per in table.items():
+        cells = []
+        for c in conditions:
+            cell = per.get(c, {})
+            text = f"{cell.get('worst_pct', 0):.2f} ({cell.get('latest_first_s', 0):.0f} s)"
+            if cell.get("none"):
+                text += f", none {cell['none']}"
+            cells.append(text)
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    with open(args.output, "w") as f:
+        json.dump({"args": vars(args), "summary": table, "cycles": results}, f, indent=1)
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()
