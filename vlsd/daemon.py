@@ -248,7 +248,9 @@ class Daemon:
         if cfg.truck.calibration is not None and Path(cfg.truck.calibration).exists():
             calibration = calibration_for(cfg.truck.calibration, path, self.truck)
             log.info("calibration %s: %s", cfg.truck.calibration, calibration.values())
-        session = Session(model, pipeline_config, cfg.aggregate_config(), held, calibration)
+        session = Session(
+            model, pipeline_config, cfg.aggregate_config(), held, calibration, self.truck.params
+        )
         if cfg.truck.calibrate_when_empty and cfg.truck.calibration is not None:
             self._empty_watch = EmptyTripWatch(
                 cfg.truck.calibration,
