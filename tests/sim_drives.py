@@ -8,6 +8,7 @@ import can
 import numpy as np
 
 from vlsd import models
+from vlsd.aggregate import AggregateConfig
 from vlsd.pipeline import PipelineConfig
 from vlsd.session import Session
 from vlsd.sim.cycle import SpeedTrace
@@ -40,9 +41,12 @@ def slow_drive(sensors: SensorConfig, top_kmh: float = 55.0, seed: int = 5) -> I
 
 
 def session_after(frames: Iterable[Frame], config: PipelineConfig | None = None) -> Session:
-    """The shipped model's session after these frames."""
+    """The shipped model's session after these frames, published from the network's windows:
+    these tests are about the gate and the sources, and four pulls are too little for the trip
+    fit to confirm the network (the default rule, fused)."""
     path = models.shipped()
-    session = Session.from_path(path, config or PipelineConfig())
+    network = AggregateConfig(published_from="network")
+    session = Session.from_path(path, config or PipelineConfig(), network)
     for t, can_id, data in frames:
         session.feed(can.Message(timestamp=t, arbitration_id=can_id, data=data))
     return session

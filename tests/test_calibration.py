@@ -75,7 +75,7 @@ def test_gain_fit_recovers_a_known_torque_gain(logs, model) -> None:
 def _final_error(capsys, log: Path, mass_kg: float, *extra: str) -> float:
     import json
 
-    assert main(["replay", str(log), "--json", *extra]) == 0
+    assert main(["replay", str(log), "--json", "--published-from", "network", *extra]) == 0
     summary = json.loads(capsys.readouterr().out.splitlines()[-1])
     return 100.0 * (summary["mass_kg"] - mass_kg) / mass_kg
 
