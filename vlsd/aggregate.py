@@ -26,6 +26,15 @@ last converged estimate from the state file, or the one before a loading stop) i
 with state "held" until a new estimate converges. If a converged estimate later loses its
 convergence (the spread grows: the load changed unseen), its last converged value is held.
 
+What is published (`AggregateConfig.published_from`). "network": the windows' median as above
+(the paper's way). "fit": the trip fit (vlsd.tripfit: every gated second of the trip, force
+against the accelerometer, so grade and a steady wind stay out of the mass) once its standard
+error is within `fit.max_se_pct`. "fused", the default: the fit; before it is sure, the network's
+converged median where it lies within `agreement_sigmas` of the fit's uncertainty (standard error
+and `fit_floor_pct` of the mass), and both weighted where both count. A network trained on flat
+roads knows nothing of grades, and a window cannot tell a steady wind from mass: the fit says
+where the network may be believed. `bench/published.py` compares the rules on tuning cycles.
+
 Bounds. Only a mass a truck can have, and one the model was trained for, is published:
 `AggregateConfig.mass_bounds_kg`, by default (`mass_bounds`) the model's trained mass range
 intersected with the truck's curb..maximum mass and widened by MASS_MARGIN (10 %) each way, for
