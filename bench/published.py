@@ -106,6 +106,8 @@ def main() -> None:
         for c in conditions:
             cell = per.get(c, {})
             text = f"{cell.get('worst_pct', 0):.2f} ({cell.get('latest_first_s', 0):.0f} s)"
+            if cell.get("none") == len(masses):
+                text = "–"
             if cell.get("none"):
                 text += f", none {cell['none']}"
             cells.append(text)
