@@ -28,6 +28,7 @@ from vlsd.model import load_model
 from vlsd.models import shipped
 from vlsd.pipeline import PipelineConfig
 from vlsd.session import Session
+from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import CycleRun
 
@@ -47,12 +48,12 @@ RULES: Mapping[str, AggregateConfig] = {
 }
 
 
-def one_cycle(args: tuple[str, float, str, int]) -> tuple[str, float, dict[str, Any]]:
-    model_path, mass, condition, seed = args
+def one_cycle(args: tuple[str, float, str, int, bool]) -> tuple[str, float, dict[str, Any]]:
+    model_path, mass, condition, seed, vdc2 = args
     model = load_model(model_path)
     road_seed = seed + ROAD_SEED_OFFSET
     road, wind = Condition(condition).specs(road_seed)
-    spec = road_and_wind_spec(mass, seed, road, wind, road_seed)
+    spec = road_and_wind_spec(mass, seed, road, wind, road_seed, sensors=SensorConfig(vdc2=vdc2))
     config = PipelineConfig.for_model(model.metadata)
     sessions = {name: Session(model, config, rule) for name, rule in RULES.items()}
     runs = {name: PublishedRun(mass, None, None, None, None) for name in sessions}
@@ -87,12 +88,17 @@ def main() -> None:
     ap.add_argument("--masses", default="6800,8400,10000")
     ap.add_argument("--seed", type=int, default=12, help="cycle k's seed: seed * 1000 + k")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--no-vdc2", action="store_true", help="a truck without VDC2: the fit on wheel speed only"
+    )
     ap.add_argument("-o", "--output", default="published-rules.json")
     args = ap.parse_args()
     masses = [float(m) for m in args.masses.split(",")]
     conditions = args.conditions.split(",")
     jobs = [
-        (args.model, m, c, args.seed * 1000 + k) for c in conditions for k, m in enumerate(masses)
+        (args.model, m, c, args.seed * 1000 + k, not args.no_vdc2)
+        for c in conditions
+        for k, m in enumerate(masses)
     ]
     t0 = time.time()
     with Pool(args.workers) as pool:
