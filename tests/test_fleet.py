@@ -194,3 +194,18 @@ def test_the_batch_itself_failing_is_an_error(tmp_path: Path) -> None:
 def test_vlsd_run_imports_neither_ray_nor_pyarrow(tmp_path: Path) -> None:
     modules = imported_by_run(tmp_path)
     assert offenders(modules, ("ray", "pyarrow", "vlsd.fleet", "vlsd.cli.fleet")) == []
+
+
+def test_the_truck_profile_is_checked_against_the_model(fleet: Path, tmp_path: Path) -> None:
+    """`--truck` as on replay: a class-2 model is refused for the tractor in one line; the
+    tractor's own model runs the batch (its trip fit on the tractor's driveline)."""
+    from vlsd import models
+
+    out = tmp_path / "t.parquet"
+    log = str(fleet / REAL[0])
+    assert fleet_replay(log, "-o", str(out), "--truck", "class5-tractor") != 0
+    assert not out.exists()
+    tractor = models.available("class5-tractor")["tractor/N4"]
+    args = ["-o", str(out), "--truck", "class5-tractor", "--model", str(tractor)]
+    assert fleet_replay(log, *args) == 0
+    assert [r["status"] for r in table(out)] == ["ok"]

@@ -104,9 +104,8 @@ class _Trips:
 def bulk_log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
     """`log_trips` on the bulk path: the same rows."""
     try:
-        session = cast(
-            BulkSession, BulkSession.from_path(job.model_path, job.config, job.aggregate)
-        )
+        opened = BulkSession.from_path(job.model_path, job.config, job.aggregate, truck=job.truck)
+        session = cast(BulkSession, opened)
         frames, _ = read_frames(path, Counter())
         watch = _Watch(session)
         t = frames.t

@@ -16,9 +16,8 @@ import time
 from typing import Any
 
 from vlsd.aggregate import PUBLISHED_FROM
-from vlsd.cli import COMMANDS, chosen_model
+from vlsd.cli import COMMANDS, add_truck_option, chosen_model
 from vlsd.errors import UsageError, check_writable
-from vlsd.truck import REFERENCE_TRUCK
 
 FLUSH_S = 30.0  # wall time between rewrites of the table while the batch runs
 
@@ -49,8 +48,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--max-laden-kg",
         type=float,
-        default=REFERENCE_TRUCK.max_laden_mass_kg,
-        help="maximum laden mass where --masses gives none (default: the reference truck's)",
+        default=None,
+        help="maximum laden mass where --masses gives none (default: the --truck profile's)",
     )
     r.add_argument("--plots", metavar="DIR", help="a PNG per truck (mass per trip over time)")
     r.add_argument("--model", help="model file (default: the packaged one)")
@@ -67,6 +66,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="what the published mass comes from, as vlsd replay (default: fused)",
     )
+    add_truck_option(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_do_replay)
 
@@ -81,19 +81,25 @@ def _workers(text: str) -> int:
     return n
 
 
-def _job(model: str | None, published_from: str | None = None) -> Any:
+def _job(model: str | None, published_from: str | None = None, truck: str | None = None) -> Any:
+    """What every task needs: the model (checked against the truck profile), the pipeline's
+    settings, the publishing rule and the profile's truck."""
     from vlsd.aggregate import AggregateConfig
     from vlsd.fleet.trips import FleetJob
     from vlsd.model.file import read_metadata
     from vlsd.pipeline.config import PipelineConfig
+    from vlsd.truck.profile import DEFAULT_PROFILE, check_model_profile, load_profile
 
     path = chosen_model(model)
+    profile = load_profile(truck or DEFAULT_PROFILE)
+    metadata = read_metadata(path)
+    check_model_profile(metadata, profile, f"model {path}")
     try:
-        config = PipelineConfig.for_model(read_metadata(path), reference_torque_nm=None)
+        config = PipelineConfig.for_model(metadata, reference_torque_nm=None)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     aggregate = None if published_from is None else AggregateConfig(published_from=published_from)
-    return FleetJob(path, config, aggregate)
+    return FleetJob(path, config, aggregate, profile.params)
 
 
 def _task(reader: str) -> Any:
@@ -133,7 +139,10 @@ def _do_replay(args: argparse.Namespace) -> int:
     if not logs:
         raise UsageError(f"expected logs, but {' '.join(args.paths)} names none")
     masses = Masses(args.masses)
-    job = _job(args.model, args.published_from)
+    job = _job(args.model, args.published_from, args.truck)
+    max_laden_kg = args.max_laden_kg
+    if max_laden_kg is None:  # the profile's
+        max_laden_kg = job.truck.max_laden_mass_kg
     rows = read_table(args.output)
     done = {r["log_sha256"] for r in rows if r.get("log_sha256")}
     digests: dict[str, str | None] = {}
@@ -153,9 +162,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     try:
         with Progress(len(todo), "fleet replay", enabled=enabled) as bar:
             for log, trips in run_batch(todo, job, args.workers, args.address, _task(args.reader)):
-                new[log] = [
-                    complete_row(t, log, digests[log], masses, args.max_laden_kg) for t in trips
-                ]
+                new[log] = [complete_row(t, log, digests[log], masses, max_laden_kg) for t in trips]
                 bar.update(suffix=f"{sum(len(v) for v in new.values())} trips")
                 if time.perf_counter() - last_flush > FLUSH_S:
                     write_table(args.output, rows + _in_order(new, order))

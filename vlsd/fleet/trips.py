@@ -41,6 +41,7 @@ from vlsd.j1939.tp import BamReassembler
 from vlsd.pipeline.config import PipelineConfig
 from vlsd.replay import Replay, explain, finite_round, replay_log
 from vlsd.session import PowerCycles, Session, SessionStats
+from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
 STOP_CHECK_S = 1.0  # frame time between looks at the session's loading-stop count
 MIN_TRIP_M = 10.0  # a trip shorter than this, without a window, is a standstill: no trip
@@ -59,6 +60,7 @@ class FleetJob:
     model_path: str
     config: PipelineConfig
     aggregate: AggregateConfig | None = None  # None: the daemon's default
+    truck: TruckParams = REFERENCE_TRUCK  # the profile's truck (the trip fit's driveline)
 
 
 def name_label(name: int) -> str:
@@ -242,7 +244,7 @@ def log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
     """The trip rows of one log (the columns of `vlsd.fleet.table` that a log decides); one
     failed row when it cannot be read."""
     try:
-        session = Session.from_path(job.model_path, job.config, job.aggregate)
+        session = Session.from_path(job.model_path, job.config, job.aggregate, truck=job.truck)
         report = Replay.of(path, job.config)
         watch = _Watch(session)
         for estimate, published in replay_log(report, session, watch.through):
