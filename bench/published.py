@@ -23,7 +23,7 @@ from typing import Any
 
 from vlsd.aggregate import ActivationRule, AggregateConfig
 from vlsd.dataset import road_and_wind_spec
-from vlsd.evaluate import CONDITIONS, ROAD_SEED_OFFSET, Condition, PublishedRun, _note
+from vlsd.evaluate import CONDITIONS, ROAD_SEED_OFFSET, Condition, PublishedRun, note_published
 from vlsd.model import load_model
 from vlsd.models import shipped
 from vlsd.pipeline import PipelineConfig
@@ -61,7 +61,7 @@ def one_cycle(args: tuple[str, float, str, int, bool]) -> tuple[str, float, dict
         msg = to_message(frame)
         for name, session in sessions.items():
             for _window, published in session.feed(msg):
-                _note(runs[name], session, published.mass_kg, frame[0] - spec.start_s)
+                note_published(runs[name], session, published.mass_kg, frame[0] - spec.start_s)
     return condition, mass, {n: [r.worst_pct, r.first_gated_s, r.final_kg] for n, r in runs.items()}
 
 

@@ -288,11 +288,12 @@ class Aggregator:
         self._used += 1
         self.windows_used_total += 1
         self._last_mass_kg = mass_kg
+        combined = self._combine()
         if self.config.published_from != "fit":
-            estimate, spread, distinct = self._combine()
-            if self._converges(estimate, spread, distinct) and not self._within(estimate or 0.0):
+            estimate = combined[0]
+            if self._converges(*combined) and not self._within(estimate or 0.0):
                 self.refused["estimate_out_of_bounds"] += 1
-        self._note_rule()
+        self._note_rule(combined)
         return True
 
     def add_fit(self, fit: FitEstimate | None, publishable: bool) -> None:
@@ -305,22 +306,25 @@ class Aggregator:
             and not self._within(fit.mass_kg)
         ):
             self.refused["fit_out_of_bounds"] += 1
-        self._note_rule()
+        self._note_rule(self._combine())
 
-    def _note_rule(self) -> None:
-        now = self._rule()
+    def _note_rule(self, combined: tuple[float | None, float | None, int]) -> None:
+        now = self._rule(combined)
         if now is not None:
             self._converged = now
 
-    def _rule(self) -> tuple[float, float, str] | None:
-        """(mass, spread, source) if something is publishable now, else None."""
+    def _rule(
+        self, combined: tuple[float | None, float | None, int]
+    ) -> tuple[float, float, str] | None:
+        """(mass, spread, source) if something is publishable now (`combined`: the windows'
+        `_combine()`), else None."""
         cfg = self.config
         mode = cfg.published_from
         fit = self._fit
         fit_ok = fit is not None and self._fit_ok and self._within(fit.mass_kg)
         if mode == "fit" or (mode == "fused" and fit is None):
             return (fit.mass_kg, fit.se_kg, "fit") if fit is not None and fit_ok else None
-        estimate, spread, distinct = self._combine()
+        estimate, spread, distinct = combined
         net_ok = self._meets_rule(estimate, spread, distinct)
         if mode == "network":
             return (estimate, spread, "network") if net_ok else None  # type: ignore[return-value]
@@ -408,9 +412,10 @@ class Aggregator:
         return self._converges(estimate, spread, distinct) and self._within(float(estimate or 0))
 
     def current(self) -> Published:
-        _, _, distinct = self._combine()
+        combined = self._combine()
+        distinct = combined[2]
         mass_kg, spread_kg, source = None, None, None
-        now = self._rule()
+        now = self._rule(combined)
         if now is not None:
             state = "converged"
             mass_kg, spread_kg, source = now

@@ -170,7 +170,7 @@ def condition_cycle(
         msg = to_message((t_s, can_id, data))
         for name, session in sessions.items():
             for _estimate, pub in session.feed(msg):
-                _note(runs[name], session, pub.mass_kg, t_s - spec.start_s)
+                note_published(runs[name], session, pub.mass_kg, t_s - spec.start_s)
     result = CycleResult(mass_kg, published=runs)
     for key in configs:
         result.windows[key] = [
@@ -187,7 +187,8 @@ def published_name(model: str, mode: str) -> str:
     return model if mode == AggregateConfig().published_from else f"{model} {mode}"
 
 
-def _note(run: PublishedRun, session: Session, mass_kg: float | None, t_s: float) -> None:
+def note_published(run: PublishedRun, session: Session, mass_kg: float | None, t_s: float) -> None:
+    """Fold one published value (None: nothing yet) into a cycle's `PublishedRun`."""
     if mass_kg is None:
         return
     if run.first_s is None:

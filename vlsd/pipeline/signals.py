@@ -346,19 +346,21 @@ class Signals:
     def accelerations(self, t: float) -> tuple[float, float]:
         """(wheel-speed slope, accelerometer) at t, NaN where not held fresh: what the trip fit
         reads besides the network's inputs."""
-        nan = math.nan
         if self.derived is not None:  # the network's acceleration is the wheel speed's slope
-            wheel, sensed = "accel_mps2", SENSED_ACCEL
-        else:
-            wheel, sensed = "", "accel_mps2"
-        if wheel:
-            a_wheel = self.by_name[wheel].value if self.fresh(wheel, t) is None else nan
-        else:
+            a_wheel = self._fresh_value("accel_mps2", t)
+            sensed = SENSED_ACCEL
+        else:  # the network's is the accelerometer; the slope is the plausibility check's
             w = self.wheel_slope
             fresh = w is not None and w.fresh(t, self.stale_s["speed_mps"])
-            a_wheel = w.value if fresh and w is not None else nan
-        a_sensed = self.by_name[sensed].value if self.fresh(sensed, t) is None else nan
-        return a_wheel, a_sensed
+            a_wheel = w.value if fresh and w is not None else math.nan
+            sensed = "accel_mps2"
+        return a_wheel, self._fresh_value(sensed, t)
+
+    def _fresh_value(self, name: str, t: float) -> float:
+        """A tracked signal's held value if fresh at t, else NaN (also when not tracked)."""
+        if name not in self.by_name or self.fresh(name, t) is not None:
+            return math.nan
+        return self.by_name[name].value
 
     def engine_sa(self) -> int | None:
         sa = self.by_name["engine_speed_rpm"].sa
