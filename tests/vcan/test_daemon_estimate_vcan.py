@@ -30,6 +30,7 @@ Proved here:
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import time
@@ -100,9 +101,13 @@ def tolerance(model: ModelChoice) -> float:
 
 # The manoeuvres here (a minute of pulls) are too little for the trip fit to confirm the network
 # (vlsd.tripfit; the default rule then publishes nothing): these tests are about the daemon on a
-# real bus, so they publish from the network, the daemon and replay alike.
+# real bus, so they publish the paper's way, the daemon and replay alike: from the network, with
+# no window refused for a grade (a window near the 0.5 % grade limit flips with canplayer's
+# re-timing, and the live estimate once landed 46 kg from the offline one, past REPLAY_JITTER_KG).
 PUBLISHED_FROM = "network"
-AGGREGATION = {"aggregation": {"published_from": PUBLISHED_FROM}}
+AGGREGATION = {
+    "aggregation": {"published_from": PUBLISHED_FROM, "activation": {"max_grade_pct": math.inf}}
+}
 
 
 def manoeuvre_args(speed_kmh: float, seed: int) -> list[str]:
@@ -112,7 +117,7 @@ def manoeuvre_args(speed_kmh: float, seed: int) -> list[str]:
 def replay(log: Path, model: ModelChoice) -> list[dict[str, object]]:
     """`vlsd replay LOG --json` (the offline contract): window records, then the summary."""
     args = [VLSD, "replay", str(log), "--json", "--accel-source", model.accel_source]
-    args += ["--published-from", PUBLISHED_FROM]
+    args += ["--published-from", PUBLISHED_FROM, "--max-grade-pct", "inf"]
     if not model.shipped:
         args += ["--model", str(model.path)]
     out = run_tool(args, timeout_s=120.0).stdout

@@ -23,7 +23,7 @@ from typing import Any
 import can
 
 from vlsd import models
-from vlsd.aggregate import PUBLISHED_FROM, AggregateConfig, Published
+from vlsd.aggregate import PUBLISHED_FROM, ActivationRule, AggregateConfig, Published
 from vlsd.calibration import calibration_for
 from vlsd.cli import add_command, add_truck_option, chosen_model, require_extra
 from vlsd.errors import UsageError, check_writable
@@ -93,6 +93,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         default=AggregateConfig().published_from,
         help="what the published mass comes from: the network's windows, the trip fit, or "
         "the fit with the network where they agree (vlsd.aggregate)",
+    )
+    p.add_argument(
+        "--max-grade-pct",
+        type=float,
+        default=ActivationRule().max_grade_pct,
+        help="windows sensing more grade are not used by a network trained on flat roads "
+        "(inf: none refused; the daemon's aggregation.activation.max_grade_pct)",
     )
     p.set_defaults(func=_do_replay)
 
@@ -169,7 +176,11 @@ def _do_replay(args: argparse.Namespace) -> int:
             config = PipelineConfig.for_model(metadata, **overrides)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        aggregate = AggregateConfig(published_from=args.published_from)
+        try:
+            activation = ActivationRule(max_grade_pct=args.max_grade_pct)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        aggregate = AggregateConfig(published_from=args.published_from, activation=activation)
         session = Session.from_path(
             model_path, config, aggregate, calibration=calibration, truck=profile.params
         )
