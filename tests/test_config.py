@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -235,4 +236,14 @@ def test_a_config_beyond_its_size_bound_is_refused_unread(tmp_path: Path, kind: 
         ConfigError,
         match=f"expected a configuration file of at most {MAX_CONFIG_BYTES // 1024} KiB",
     ):
+        load_config(path)
+
+
+def test_the_grade_rule_can_be_switched_off_with_inf(tmp_path: Path) -> None:
+    """`.inf` is taken where the key's range is open upwards (max_grade_pct), nowhere else."""
+    path = tmp_path / "vlsd.yaml"
+    path.write_text("aggregation:\n  activation:\n    max_grade_pct: .inf\n")
+    assert load_config(path).aggregate_config().activation.max_grade_pct == math.inf
+    path.write_text("aggregation:\n  max_spread_pct: .inf\n")
+    with pytest.raises(ConfigError, match="max_spread_pct"):
         load_config(path)

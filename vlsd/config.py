@@ -203,7 +203,8 @@ class _Section:
             raise _fail(full, expected, value)
         number = float(value)
         if (
-            not math.isfinite(number)
+            math.isnan(number)
+            or (math.isinf(number) and hi != math.inf)  # .inf only where the range says so
             or (lo is not None and (number <= lo if lo_open else number < lo))
             or (hi is not None and number > hi)
         ):
