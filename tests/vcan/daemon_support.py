@@ -24,8 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
 import yaml
-from vcan_support import PROBE_ID, VCAN_CHANNEL, Candump, CanFrame
+from vcan_support import PROBE_ID, VCAN_CHANNEL, Candump, CanFrame, raise_rcvbuf
 
 from vlsd.config import TruckConfig, packaged_model_path
 from vlsd.j1939.ids import parse_id
@@ -409,6 +410,48 @@ class TimedCandump(Candump):
             self._drain(0.05)
             frames = self.timed()
         return frames
+
+
+class BusRecorder:
+    """Every frame on `channel` with the receive time python-can gives it, as the daemon reads
+    them: SocketCAN's nanosecond timestamp as a float. `candump -L` keeps only microseconds, and a
+    10 Hz grid point that falls between a frame's microsecond and its nanosecond time holds
+    another frame: measured offline on the canplayer test's log with canplayer-like jitter, 3 of
+    60 runs moved the final estimate (by up to 0.73 kg; CI once saw 2.5 kg). A log written with
+    `repr` of these times replays with exactly the daemon's times."""
+
+    def __init__(self, channel: str = VCAN_CHANNEL) -> None:
+        self.channel = channel
+        self._frames: list[tuple[float, CanFrame]] = []
+        self._stop = threading.Event()
+        self._bus: can.BusABC | None = None
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> BusRecorder:
+        # bound once the bus exists: nothing sent after this returns is missed
+        self._bus = can.Bus(interface="socketcan", channel=self.channel)
+        raise_rcvbuf(self._bus.socket)  # type: ignore[attr-defined]
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+        return self
+
+    def _read(self) -> None:
+        assert self._bus is not None
+        while not self._stop.is_set():
+            msg = self._bus.recv(timeout=0.05)
+            if msg is not None and not msg.is_error_frame:
+                self._frames.append((msg.timestamp, CanFrame.from_message(msg)))
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        if self._bus is not None:
+            self._bus.shutdown()
+
+    def timed(self) -> list[tuple[float, CanFrame]]:
+        """Frames received so far (candump's probes left out), in arrival order."""
+        return [(t, f) for t, f in list(self._frames) if f.is_extended or f.can_id != PROBE_ID]
 
 
 def from_sa(frames: Sequence[tuple[float, CanFrame]], sa: int) -> list[tuple[float, CanFrame]]:

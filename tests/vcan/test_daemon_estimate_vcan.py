@@ -19,11 +19,12 @@ models': wheel), else set to the model's.
 Proved here:
 - the estimate on the bus (CVW, SPN 1585 and 1760) is "not available" until it converges, then
   within tolerance() of the simulated mass, and the daemon's estimate equals `vlsd replay` of what
-  candump recorded (every frame processed);
+  was on the bus (every frame processed), recorded at the daemon's own receive times (BusRecorder:
+  candump's microseconds are not enough for exact equality);
 - SIGTERM: exit 0 and the state file holds the estimate; a restart broadcasts it (held) from
   its first CVW frame instead of "not available";
 - `canplayer` replaying a simulated log: the daemon gives exactly what `vlsd replay` gives for
-  the frames as candump recorded them, and the log's own offline estimate within the spread that
+  the frames as they were on the bus, and the log's own offline estimate within the spread that
   canplayer's timing jitter causes (REPLAY_JITTER_KG, measured offline).
 """
 
@@ -45,6 +46,7 @@ from daemon_support import (
     PGN_VLSD_STATUS,
     STATE_HELD,
     VLSD,
+    BusRecorder,
     DaemonProcess,
     ModelChoice,
     TimedCandump,
@@ -125,8 +127,9 @@ def replay(log: Path, model: ModelChoice) -> list[dict[str, object]]:
 
 
 def write_log(path: Path, frames: Timed, channel: str = "can0") -> None:
-    """A candump -L log of recorded frames (what `vlsd replay` and canplayer read)."""
-    path.write_text("".join(f"({t:.6f}) {channel} {f.text}\n" for t, f in frames))
+    """A candump -L log of recorded frames (what `vlsd replay` and canplayer read), each time
+    written with `repr`, so that it reads back as the very float it was."""
+    path.write_text("".join(f"({t!r}) {channel} {f.text}\n" for t, f in frames))
 
 
 def cvw_values(frames: Timed) -> list[float | None]:
@@ -140,6 +143,7 @@ class Converged:
     workdir: Path
     model: ModelChoice
     frames: Timed  # everything candump saw
+    recorded: Timed  # everything python-can saw, at the daemon's own receive times
     exit_code: int
     state_file: Path
     printed: list[dict[str, str]]
@@ -158,7 +162,7 @@ def converged(tmp_path_factory: pytest.TempPathFactory, model: ModelChoice) -> I
         state, model.config_value, accel_source=model.config_accel_source, **AGGREGATION
     )
     sim_frames = 0
-    with TimedCandump() as dump, DaemonProcess(config, workdir) as daemon:
+    with TimedCandump() as dump, BusRecorder() as rec, DaemonProcess(config, workdir) as daemon:
         for speed_kmh, seed in MANOEUVRES:
             args = manoeuvre_args(speed_kmh, seed)
             args += ["--interface", "socketcan", "--channel", VCAN_CHANNEL, "--rate", "1"]
@@ -174,6 +178,7 @@ def converged(tmp_path_factory: pytest.TempPathFactory, model: ModelChoice) -> I
             workdir,
             model,
             frames,
+            rec.timed(),
             code,
             state,
             daemon.printed(),
@@ -212,10 +217,11 @@ def test_cvw_is_not_available_until_converged_then_the_simulated_mass(
 def assert_daemon_equals_replay_of_recording(
     frames: Timed, printed: list[dict[str, str]], sim_frames: int, workdir: Path, model: ModelChoice
 ) -> float:
-    """What candump saw, replayed offline, gives the daemon's every window and its final
-    estimate: same frames, same kernel timestamps, same result. Returns the offline mass."""
+    """What was on the bus, replayed offline, gives the daemon's every window and its final
+    estimate: same frames, same receive times (BusRecorder's, not candump's microseconds), same
+    result. Returns the offline mass."""
     sim = [(t, f) for t, f in frames if f.can_id & 0xFF != 128]
-    assert len(sim) == sim_frames  # candump saw every simulated frame
+    assert len(sim) == sim_frames  # the recorder saw every simulated frame
     log = workdir / "recorded.log"
     write_log(log, sim)
     records = replay(log, model)
@@ -238,7 +244,9 @@ def test_daemon_estimate_equals_the_offline_replay_of_what_was_on_the_bus(
     converged: Converged,
 ) -> None:
     c = converged
-    assert_daemon_equals_replay_of_recording(c.frames, c.printed, c.sim_frames, c.workdir, c.model)
+    assert_daemon_equals_replay_of_recording(
+        c.recorded, c.printed, c.sim_frames, c.workdir, c.model
+    )
 
 
 def test_sigterm_saves_the_estimate_and_a_restart_holds_it(
@@ -295,11 +303,11 @@ def test_canplayer_replay_matches_the_offline_replay(
         None, model.config_value, accel_source=model.config_accel_source, **AGGREGATION
     )
     duration_s = len(MANOEUVRES) * (MANOEUVRE_S + GAP_S)
-    with TimedCandump() as dump, DaemonProcess(config, tmp_path) as daemon:
+    with BusRecorder() as rec, DaemonProcess(config, tmp_path) as daemon:
         can_utils.run("canplayer", "-I", str(log), "vcan0=can0", timeout_s=duration_s + 30)
         time.sleep(1.5)
         assert daemon.stop() == 0
-        frames = dump.timed()
+        frames = rec.timed()
     printed = daemon.printed()
     assert len(printed) == len(records) - 1  # every window of the log, as offline
     # exact: the daemon did what `vlsd replay` does with the frames as they arrived ...
