@@ -84,7 +84,9 @@ truck:
   # be writable: /var/lib/vlsd/truck.cal.yaml) and remove the marker.
   calibrate_when_empty: false
 
-# Model file; null: the one packaged with vlsd (vlsd/models/N4.npz).
+# Model file; null: the one packaged with vlsd for truck.profile (class2-rigid:
+# vlsd/models/N4.npz; class5-tractor: vlsd/models/tractor/N4.npz). A profile file vlsd ships no
+# model for needs one here.
 model: null
 
 # CVW (PGN 65136) broadcast period in seconds, 0.1..60. The FMS standard uses 10.

@@ -198,14 +198,14 @@ def test_vlsd_run_imports_neither_ray_nor_pyarrow(tmp_path: Path) -> None:
 
 def test_the_truck_profile_is_checked_against_the_model(fleet: Path, tmp_path: Path) -> None:
     """`--truck` as on replay: a class-2 model is refused for the tractor in one line; the
-    tractor's own model runs the batch (its trip fit on the tractor's driveline)."""
+    tractor's own model runs the batch (its trip fit on the tractor's driveline), the one vlsd
+    ships for it when no --model is given."""
     from vlsd import models
 
     out = tmp_path / "t.parquet"
     log = str(fleet / REAL[0])
-    assert fleet_replay(log, "-o", str(out), "--truck", "class5-tractor") != 0
+    args = ["-o", str(out), "--truck", "class5-tractor"]
+    assert fleet_replay(log, *args, "--model", str(models.shipped())) != 0
     assert not out.exists()
-    tractor = models.available("class5-tractor")["tractor/N4"]
-    args = ["-o", str(out), "--truck", "class5-tractor", "--model", str(tractor)]
     assert fleet_replay(log, *args) == 0
     assert [r["status"] for r in table(out)] == ["ok"]

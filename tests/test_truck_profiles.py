@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
+import uuid
 from dataclasses import replace
 from pathlib import Path
 
@@ -15,6 +17,7 @@ import yaml
 from support import write_tiny_model
 
 from vlsd.config import parse_config
+from vlsd.daemon import Daemon
 from vlsd.errors import ConfigError, DataError
 from vlsd.j1939.codec import Codec
 from vlsd.model.file import read_metadata
@@ -263,6 +266,12 @@ def test_the_tractor_is_gated_in_its_top_gear_and_replayed_with_its_model(
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout.splitlines()[-1])
     assert summary["summary"] and summary["samples_accepted"] > 300
+    # without --model: the model vlsd ships for the tractor (the class-2 one would be refused)
+    done = vlsd("replay", str(log), "--truck", "class5-tractor", "--json")
+    assert done.returncode == 0, done.stderr
+    windows = [json.loads(line) for line in done.stdout.splitlines()[:-1]]
+    masses = [w["window_mass_kg"] for w in windows if w.get("window_mass_kg") is not None]
+    assert masses and all(abs(m - 30000.0) < 3000.0 for m in masses)
     refused = vlsd("replay", str(log), "--model", str(model))  # --truck class2-rigid
     assert refused.returncode == 65 and "Traceback" not in refused.stderr
     assert refused.stderr.count("\n") == 1 and "class2-rigid" in refused.stderr
@@ -291,14 +300,45 @@ def test_commands_say_in_one_line_what_they_cannot_do_for_a_truck(
     assert named in errors[0]
 
 
-def test_the_daemon_refuses_a_model_made_for_another_truck(tmp_path: Path) -> None:
+def test_the_daemon_takes_the_model_shipped_for_its_truck_profile() -> None:
+    cfg = parse_config(
+        {
+            "bus": {"interface": "virtual", "channel": f"profiles-{uuid.uuid4().hex[:8]}"},
+            "truck": {"profile": "class5-tractor"},
+            "state_file": None,
+        }
+    )
+    assert cfg.model_path() == shipped("tractor/N4")
+    daemon = Daemon(cfg)
+    thread = threading.Thread(target=daemon.run, daemon=True)
+    thread.start()
+    try:
+        assert daemon.ready.wait(10.0)
+    finally:
+        daemon.request_stop()
+        thread.join(5.0)
+    assert not thread.is_alive() and daemon.session is not None
+    assert daemon.session.model.metadata["truck_profile"] == TRACTOR.metadata()
+
+
+@pytest.mark.parametrize("case", ["class-2 model", "profile file without a shipped model"])
+def test_the_daemon_refuses_a_model_made_for_another_truck(tmp_path: Path, case: str) -> None:
+    if case == "class-2 model":
+        truck, model, named = (
+            "class5-tractor",
+            f"model: {shipped()}\n",
+            "truck profile class5-tractor",
+        )
+    else:  # the tractor's parameters under another name: vlsd ships no model for it
+        doc = shipped_document("class5-tractor") | {"name": "my-tractor"}
+        (tmp_path / "mine.yaml").write_text(yaml.safe_dump(doc))
+        truck, model, named = str(tmp_path / "mine.yaml"), "", "ships none for it"
     config = tmp_path / "vlsd.yaml"
     config.write_text(
-        "bus: {interface: virtual, channel: profiles}\n"
-        "truck: {profile: class5-tractor}\n"
-        "state_file: null\n"
+        f"bus: {{interface: virtual, channel: profiles}}\ntruck: {{profile: {truck}}}\n"
+        f"state_file: null\n{model}"
     )
     done = vlsd("run", "--config", str(config))
     errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
     assert done.returncode == 65 and "Traceback" not in done.stderr
-    assert len(errors) == 1 and "truck profile class5-tractor" in errors[0]
+    assert len(errors) == 1 and named in errors[0]

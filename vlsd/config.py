@@ -20,10 +20,10 @@ from typing import Any
 import can
 import yaml
 
+from vlsd import models
 from vlsd.aggregate import PUBLISHED_FROM, ActivationRule, AggregateConfig
 from vlsd.errors import ConfigError
 from vlsd.j1939.name import SETTABLE_FIELDS, Name
-from vlsd.models import shipped
 from vlsd.pipeline.config import (
     ACCEL_SOURCES,
     DEFAULT_ACCEL_SOURCE,
@@ -41,9 +41,15 @@ LOG_LEVELS = ("debug", "info", "warning", "error")
 INTERFACES = tuple(sorted(can.interfaces.VALID_INTERFACES))
 
 
-def packaged_model_path() -> Path:
-    """The shipped default model (vlsd.models.DEFAULT)."""
-    return shipped()
+def packaged_model_path(profile: str = "class2-rigid") -> Path:
+    """The shipped model for truck profile `profile` (a shipped profile's name or a profile
+    file, by the name it gives): N4 for the class-2 rigid truck, vlsd/models/tractor/N4.npz for
+    the class-5 tractor (vlsd.models.PROFILE_MODELS); DataError where vlsd ships none for it."""
+    if profile not in models.PROFILE_MODELS:
+        from vlsd.truck.profile import load_profile  # it reads YAML with this module's checks
+
+        profile = load_profile(profile).name
+    return models.default_for(profile)
 
 
 @dataclass(frozen=True)
@@ -89,7 +95,7 @@ class DaemonConfig:
     bus: BusConfig = field(default_factory=BusConfig)
     j1939: J1939Config = field(default_factory=J1939Config)
     truck: TruckConfig = field(default_factory=TruckConfig)
-    model: str | None = None  # None: the packaged model
+    model: str | None = None  # None: the model vlsd ships for truck.profile
     broadcast_period_s: float = 1.0  # CVW (the FMS standard uses 10 s)
     status_period_s: float = 1.0  # VLSD_STATUS
     state_file: str | None = DEFAULT_STATE_FILE  # None: no state kept
@@ -97,7 +103,9 @@ class DaemonConfig:
     log_level: str = "info"
 
     def model_path(self) -> Path:
-        return Path(self.model) if self.model is not None else packaged_model_path()
+        if self.model is not None:
+            return Path(self.model)
+        return packaged_model_path(self.truck.profile)
 
     def pipeline_config(self) -> PipelineConfig:
         t = self.truck

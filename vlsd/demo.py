@@ -17,12 +17,11 @@ from pathlib import Path
 
 import can
 
-from vlsd import models
 from vlsd.aggregate import Published
 from vlsd.bus import paced
-from vlsd.config import BusConfig, DaemonConfig, TruckConfig
+from vlsd.config import BusConfig, DaemonConfig, TruckConfig, packaged_model_path
 from vlsd.daemon import Daemon
-from vlsd.errors import DataError, UsageError
+from vlsd.errors import UsageError
 from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import DEFAULT_ACCEL_SOURCE
 from vlsd.replay import explain, physical_reasons
@@ -49,15 +48,7 @@ class Demo:
         if rate <= 0:
             raise UsageError(f"--rate: expected a positive speed factor, but got {rate}")
         profile = load_profile(truck)
-        if model is None and profile.name != DEFAULT_PROFILE:
-            mine = list(models.available(profile.name).values())
-            if not mine:
-                raise DataError(
-                    f"demo: expected --model FILE made for truck profile {profile.name} "
-                    f"(vlsd train --truck {truck}), but vlsd ships none for it"
-                )
-            model = str(mine[-1])
-        model_path = model or str(DaemonConfig().model_path())
+        model_path = model or str(packaged_model_path(truck))
         metadata = read_metadata(model_path)
         check_model_profile(metadata, profile, f"model {model_path}")
         self.seed = seed if seed is not None else random.SystemRandom().randrange(10_000)

@@ -99,17 +99,18 @@ def add_truck_option(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def chosen_model(given: str | None) -> str:
-    """`--model`'s path, or the packaged default model's when none is given."""
+def chosen_model(given: str | None, truck: str = "class2-rigid") -> str:
+    """`--model`'s path, or when none is given the model vlsd ships for truck profile `truck`
+    (--truck: a shipped profile's name or a profile file)."""
     if given is not None:
         return given
-    from vlsd import models
+    from vlsd.config import packaged_model_path
 
-    path = models.shipped()
+    path = packaged_model_path(truck)
     if not path.is_file():
         raise DataError(
-            f"no model: expected the packaged vlsd/models/{path.name}, but it is not "
-            "installed; give --model PATH"
+            f"no model: expected the packaged model {path}, but it is not installed; "
+            "give --model PATH"
         )
     return str(path)
 

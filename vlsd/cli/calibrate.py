@@ -42,7 +42,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--masses", metavar="CSV", help="log,mass_kg per line (header optional)")
     p.add_argument("--empty", nargs="+", default=[], metavar="LOG", help="logs run empty")
     p.add_argument("-o", "--output", required=True, help="the calibration file to write")
-    p.add_argument("--model", help="model file (default: the packaged one)")
+    p.add_argument("--model", help="model file (default: the one vlsd ships for --truck)")
     add_truck_option(p)
     p.add_argument(
         "--fit",
@@ -107,7 +107,7 @@ def _do_calibrate(args: argparse.Namespace) -> int:
 
     check_writable(args.output)
     profile = load_profile(args.truck)
-    model_path = chosen_model(args.model)
+    model_path = chosen_model(args.model, args.truck)
     model = load_model(model_path)
     check_model_profile(model.metadata, profile, f"model {model_path}")
     config = PipelineConfig.for_model(model.metadata, reference_torque_nm=args.reference_torque_nm)

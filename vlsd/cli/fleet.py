@@ -52,7 +52,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         help="maximum laden mass where --masses gives none (default: the --truck profile's)",
     )
     r.add_argument("--plots", metavar="DIR", help="a PNG per truck (mass per trip over time)")
-    r.add_argument("--model", help="model file (default: the packaged one)")
+    r.add_argument("--model", help="model file (default: the one vlsd ships for --truck)")
     r.add_argument(
         "--reader",
         choices=("bulk", "stream"),
@@ -90,7 +90,7 @@ def _job(model: str | None, published_from: str | None = None, truck: str | None
     from vlsd.pipeline.config import PipelineConfig
     from vlsd.truck.profile import DEFAULT_PROFILE, check_model_profile, load_profile
 
-    path = chosen_model(model)
+    path = chosen_model(model, truck or DEFAULT_PROFILE)
     profile = load_profile(truck or DEFAULT_PROFILE)
     metadata = read_metadata(path)
     check_model_profile(metadata, profile, f"model {path}")

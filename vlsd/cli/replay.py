@@ -46,7 +46,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "estimate and why there is or is no estimate.",
     )
     p.add_argument("file", help="the log (format by suffix; .log/.txt by content)")
-    p.add_argument("--model", help=f"model file (default: the packaged {models.DEFAULT})")
+    p.add_argument(
+        "--model", help=f"model file (default: the one vlsd ships for --truck; {models.DEFAULT})"
+    )
     add_truck_option(p)
     p.add_argument(
         "--calibration", metavar="FILE", help="the truck's correction (vlsd calibrate -o FILE)"
@@ -161,7 +163,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     if fmt == ".mf4":
         require_extra("asammdf", f"log {args.file}: reading MF4")
     with ExitStack() as stack:
-        model_path = chosen_model(args.model)
+        model_path = chosen_model(args.model, args.truck)
         overrides: dict[str, Any] = {"reference_torque_nm": args.reference_torque_nm}
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source

@@ -7,15 +7,30 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
+from vlsd.errors import DataError
+
 NAMES = ("N1", "N2", "N3", "N4")
 DEFAULT = "N4"  # the widest load range
-# truck profile -> its shipped models (the last: the demo's and evaluate's default for it)
-PROFILE_MODELS = {"class5-tractor": ("tractor/N4",)}
+# truck profile -> its shipped models (the last: its default, for the daemon, replay, fleet
+# replay, calibrate and the demo when no model is given)
+PROFILE_MODELS = {"class2-rigid": NAMES, "class5-tractor": ("tractor/N4",)}
 
 
 def shipped(name: str | None = None) -> Path:
     """The path of a shipped model (None: the default)."""
     return Path(str(resources.files("vlsd.models") / f"{name or DEFAULT}.npz"))
+
+
+def default_for(profile: str) -> Path:
+    """The default shipped model of the truck profile named `profile`; DataError (one line) where
+    vlsd ships none for it."""
+    names = PROFILE_MODELS.get(profile)
+    if not names:
+        raise DataError(
+            f"no model: expected a model made for truck profile {profile} (vlsd train --truck "
+            "PROFILE), but vlsd ships none for it; give one (--model, the daemon's model:)"
+        )
+    return shipped(names[-1])
 
 
 def available(profile: str | None = None) -> dict[str, Path]:
