@@ -15,10 +15,11 @@ Electronics capture when it is there). Per log and path, the CPU time of this pr
 - bulk: `vlsd.bulk.replay.replay_bulk`, the same end to end, and its stages: reading into arrays
   (`read_frames`), decoding and working out the signals (`BulkPipeline.prepare`, timed apart on
   a fresh pipeline), the rest (the session at the events: gate, windows, model, aggregator);
-- model: the network's share of both (its windows times one `predict_one`), and both paths
-  without it.
+- model: the network's share of each (stream: its windows times one `predict_one`; bulk: the
+  windows in `vlsd.bulk.replay.masses`' batches), and both paths without it.
 
-Each bulk run's windows and summary are checked equal to the streaming run's. The load average
+Each bulk run's windows and summary are checked equal to the streaming run's (masses within the
+batched model's rounding, `vlsd.bulk.replay.difference`). The load average
 is recorded: other work on a shared machine slows caches, and so CPU time too.
 """
 
@@ -42,7 +43,7 @@ import numpy as np
 from vlsd import models
 from vlsd.bulk.frames import read_frames
 from vlsd.bulk.pipeline import BulkPipeline
-from vlsd.bulk.replay import BulkSession, replay_bulk
+from vlsd.bulk.replay import BulkSession, difference, masses, replay_bulk
 from vlsd.logs import read_log
 from vlsd.model import load_model
 from vlsd.model.file import read_metadata
@@ -102,17 +103,21 @@ def measure(path: Path, config: PipelineConfig, repeat: int) -> dict[str, Any]:
     cpu_s["bulk_read"], _ = cpu(lambda: read_frames(path, Counter()), repeat)
     cpu_s["bulk_prepare"], _ = cpu(prepare, repeat)
     cpu_s["bulk_rest"] = max(cpu_s["bulk"] - cpu_s["bulk_read"] - cpu_s["bulk_prepare"], 0.0)
-    # the network's share, the same on both paths: its windows times one inference
+    # the network's share: its windows, one call each (stream) or in batches (bulk)
     model = load_model(str(shipped))
     window = np.zeros((model.window_len, model.n_features))
     per_window, _ = cpu(lambda: [model.predict_one(window) for _ in range(20)], repeat)
-    cpu_s["model"] = per_window / 20 * len(want.windows)
+    cpu_s["model_stream"] = per_window / 20 * len(want.windows)
+    windows = [window] * len(want.windows)
+    cpu_s["model_bulk"], _ = cpu(lambda: masses(model, windows), repeat)
     for path_name in ("stream", "bulk"):
-        cpu_s[f"{path_name}_without_model"] = cpu_s[path_name] - cpu_s["model"]
-    assert got.windows == want.windows and got.summary == want.summary, "bulk != stream"
+        cpu_s[f"{path_name}_without_model"] = cpu_s[path_name] - cpu_s[f"model_{path_name}"]
+    differ = difference((got.windows, got.summary), (want.windows, want.summary))
+    assert differ is None, f"bulk != stream: {differ}"
     row["cpu_s"] = {k: round(v, 4) for k, v in cpu_s.items()}
     row["frames_per_cpu_s"] = {k: round(n / v) if v > 0 else None for k, v in cpu_s.items()}
-    row["frames_per_cpu_s"]["model"] = None  # not a path: a share of both
+    for share in ("model_stream", "model_bulk"):
+        row["frames_per_cpu_s"][share] = None  # not a path: a share of one
     row["windows"] = len(want.windows)
     row["mass_kg"] = want.summary["mass_kg"] if want.summary else None
     row["bulk_over_python_can"] = round(cpu_s["python_can"] / cpu_s["bulk"], 2)

@@ -19,7 +19,14 @@ from support import REAL_LOGS_DIR
 from vlsd import models
 from vlsd.bulk.frames import KIND_J1939, decode, read_frames
 from vlsd.bulk.pipeline import BulkPipeline
-from vlsd.bulk.replay import BulkSession, replay_bulk
+from vlsd.bulk.replay import (
+    MASS_REL_TOL,
+    MODEL_BATCH,
+    BulkSession,
+    difference,
+    masses,
+    replay_bulk,
+)
 from vlsd.bulk.trips import bulk_log_trips
 from vlsd.cli import main as vlsd
 from vlsd.fleet.simulate import simulate_fleet
@@ -148,10 +155,15 @@ def assert_same_replay(path: Path, config: PipelineConfig) -> int:
     stream, bulk = Session.from_path(shipped, config), BulkSession.from_path(shipped, config)
     a = run_replay(path, stream)
     b = replay_bulk(path, cast(BulkSession, bulk))
-    assert b.windows == a.windows
-    assert b.summary == a.summary
-    assert bulk.stats() == stream.stats()
+    assert_close(b.windows, a.windows)
+    assert_close(b.summary, a.summary)
+    assert_close(bulk.stats(), stream.stats())
     return len(a.windows)
+
+
+def assert_close(got: object, want: object) -> None:
+    """The bulk path's results are the stream's, masses within the batched model's rounding."""
+    assert difference(got, want) is None, difference(got, want)
 
 
 @pytest.fixture(scope="module")
@@ -327,7 +339,7 @@ def test_fleet_trips_equal_the_streaming_task(
         paths.append(tmp_path / f"{name}.log")
     for path in paths:
         want = log_trips(str(path), job)
-        assert bulk_log_trips(str(path), job) == want, path.name
+        assert difference(bulk_log_trips(str(path), job), want) is None, path.name
     trips = log_trips(str(fleet_day), job)
     assert {t["ended_by"] for t in trips} >= {"loading stop", "end of log"}
     assert trips[-1]["mass_kg"] is not None
@@ -390,3 +402,34 @@ def test_random_frames_give_the_same_counts(seed: int, tmp_path: Path) -> None:
         assert bulk.stats() == stream.stats()
     assert stream.stats().events["time_jump"] > 0 and stream.stats().events["other_sender"] > 0
     assert_same_replay(path, model_config(reference_torque_nm=None))
+
+
+def test_batched_masses_equal_one_window_at_a_time(logs: dict[str, Path]) -> None:
+    model = Session.from_path(models.shipped(), model_config()).model
+    rng = np.random.default_rng(2)
+    lo, hi = model.feature_min, model.feature_max
+    windows = list(lo + (hi - lo) * rng.random((2 * MODEL_BATCH + 3, model.window_len, len(lo))))
+    windows[5] = windows[5].copy()
+    windows[5][7, 1] = np.nan  # refused by predict_one: NaN, the others still estimated
+    got = masses(model, windows)
+    for k, x in enumerate(windows):
+        if k == 5:
+            assert np.isnan(got[k])
+        else:
+            assert got[k] == pytest.approx(model.predict_one(x), rel=MASS_REL_TOL)
+
+
+@pytest.mark.parametrize("batch, queue", [(1, 3), (5, 40)])
+def test_what_waits_for_the_model_is_done_in_order(
+    logs: dict[str, Path], fleet_day: Path, batch: int, queue: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Windows and the calls between them wait and are done at many points (every few windows,
+    a few observations): the same results, trips split by loading stops and power cycles too."""
+    monkeypatch.setattr("vlsd.bulk.replay.MODEL_BATCH", batch)
+    monkeypatch.setattr("vlsd.bulk.replay.MAX_QUEUE", queue)
+    assert assert_same_replay(logs["pulls"], model_config(reference_torque_nm=None)) > 0
+    assert_same_replay(logs["troubled"], model_config(reference_torque_nm=None))
+    job = FleetJob(str(models.shipped()), model_config(reference_torque_nm=None))
+    trips = bulk_log_trips(str(fleet_day), job)
+    assert difference(trips, log_trips(str(fleet_day), job)) is None
+    assert {t["ended_by"] for t in trips} >= {"loading stop", "end of log"}

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 
 from vlsd.aggregate import AggregateConfig, Aggregator, Published, mass_bounds
 from vlsd.calibration import Calibration
@@ -24,6 +25,7 @@ from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, usable_time
 from vlsd.pipeline.reasons import explain_conditions
 from vlsd.pipeline.signals import SignalReport
+from vlsd.pipeline.windows import Window
 from vlsd.tripfit import TripFit
 from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
@@ -220,28 +222,36 @@ class Session:
             self._not_fed["not_j1939"] += 1
             return []
         windows = self._pipeline.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data))
-        out: list[tuple[WindowEstimate, Published]] = []
-        agg = self._aggregator
-        fit = self._fit
-        for window in windows:
-            if window.aux is not None:
-                fit.add(window.t_end_s, window.x, window.aux, self._observe_dt)
-                fitted = fit.estimate()
-                agg.add_fit(fitted, fit.publishable(fitted))
-            try:
-                if self.calibration is None:
-                    mass_kg = self.model.predict_one(window.x)
-                else:
-                    mass_kg = self.calibration.estimate(self.model, window.x)
-            except ValueError:  # non-finite features: the aggregator refuses it as invalid
-                mass_kg = float("nan")
-            used = agg.add_window(window.t_end_s, mass_kg, window.x, window.aux, self._observe_dt)
-            reason = None if used else agg.last_reason
-            estimate = WindowEstimate(window.t_start_s, window.t_end_s, mass_kg, reason)
-            out.append((estimate, agg.current()))
+        out = self._estimates(windows)
         if usable_time(msg.timestamp):  # a frame dropped for its time tells nothing of now
             self._observe(msg.timestamp)
         return out
+
+    def _estimates(self, windows: list[Window]) -> list[tuple[WindowEstimate, Published]]:
+        """The windows one message completed, each with the model's mass (the bulk path,
+        vlsd.bulk.replay, batches the model's calls here)."""
+        return [self._estimate(window, self._window_mass(window.x)) for window in windows]
+
+    def _window_mass(self, x: np.ndarray) -> float:
+        """The model's mass for one window (calibrated where there is a calibration)."""
+        try:
+            if self.calibration is None:
+                return self.model.predict_one(x)
+            return self.calibration.estimate(self.model, x)
+        except ValueError:  # non-finite features: the aggregator refuses it as invalid
+            return float("nan")
+
+    def _estimate(self, window: Window, mass_kg: float) -> tuple[WindowEstimate, Published]:
+        """One window and its mass through the trip fit and the aggregator."""
+        agg = self._aggregator
+        fit = self._fit
+        if window.aux is not None:
+            fit.add(window.t_end_s, window.x, window.aux, self._observe_dt)
+            fitted = fit.estimate()
+            agg.add_fit(fitted, fit.publishable(fitted))
+        used = agg.add_window(window.t_end_s, mass_kg, window.x, window.aux, self._observe_dt)
+        reason = None if used else agg.last_reason
+        return WindowEstimate(window.t_start_s, window.t_end_s, mass_kg, reason), agg.current()
 
     def _observe(self, t_s: float) -> None:
         """Loading-stop watch, once per sample period of frame time (cheap per frame)."""

@@ -3,24 +3,43 @@
 `BulkSession` is the daemon's `Session` (model, calibration, aggregator, loading stops) with a
 `BulkPipeline` in place of its pipeline: the session is fed only the frames where something
 happens, and counts the others as if it had seen them.
+
+The model runs on many windows at once (`LstmModel.predict` on MODEL_BATCH windows, about 5
+times cheaper per window than one call each): the windows wait, and so does all the session
+does to its aggregator and trip fit meanwhile (observations, new estimates, resets), in order;
+then the masses are worked out together and everything waiting is done in its order, so the
+aggregator sees what it would have seen. What cannot wait is known without it: the loading
+stops, from a twin aggregator that sees only the observations (they depend on nothing else).
+The masses differ from one window's call by rounding alone (about 1e-12 kg).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any, cast
 
 import can
 import numpy as np
 
-from vlsd.aggregate import Published
+from vlsd.aggregate import Aggregator, Published
 from vlsd.bulk.frames import KIND_ERROR, KIND_J1939, KIND_OTHER, Frames, read_frames
 from vlsd.bulk.pipeline import BulkPipeline, time_breaks
+from vlsd.model import LstmModel
 from vlsd.pipeline.core import MAX_TIMESTAMP_S
+from vlsd.pipeline.windows import Window
 from vlsd.replay import Replay, summarise
 from vlsd.session import POWER_CYCLE_GAP_S, PowerCycles, Session, WindowEstimate
+
+# windows per model call: numpy's per-call cost spread over them, while the arrays of one step
+# stay in the cache (measured here: ~356 us a window one at a time, ~60 us in 16-64, more again
+# past 256)
+MODEL_BATCH = 64
+MAX_QUEUE = 4096  # calls waiting at most (a log without windows: its observations)
 
 
 class _Msg:
@@ -51,8 +70,87 @@ class _Cycles(PowerCycles):
         return cycle
 
 
+def masses(model: LstmModel, windows: list[np.ndarray]) -> list[float]:
+    """The model's mass for each window, MODEL_BATCH at a time; NaN for a window with
+    non-finite features (where `predict_one` refuses it)."""
+    out = [math.nan] * len(windows)
+    finite = [k for k, x in enumerate(windows) if np.isfinite(x).all()]
+    for start in range(0, len(finite), MODEL_BATCH):
+        rows = finite[start : start + MODEL_BATCH]
+        batch = model.predict(np.stack([windows[k] for k in rows])).tolist()
+        for k, mass in zip(rows, batch, strict=True):
+            out[k] = mass
+    return out
+
+
+class _Waiting:
+    """The aggregator while windows wait for the model: what changes it waits too (`queue`),
+    the loading stops are counted at once by a twin that sees only the observations; the rest
+    is the aggregator's own (read after the queue is done)."""
+
+    def __init__(self, aggregator: Aggregator, queue: list[Any]) -> None:
+        self.real = aggregator
+        self.queue = queue
+        self.twin = Aggregator(aggregator.config)
+
+    @property
+    def loading_stops(self) -> int:
+        return self.twin.loading_stops
+
+    def observe(self, t_s: float, speed_mps: float | None, parking_brake: float | None) -> None:
+        self.twin.observe(t_s, speed_mps, parking_brake)
+        self.queue.append(partial(self.real.observe, t_s, speed_mps, parking_brake))
+
+    def new_estimate(self) -> None:
+        self.queue.append(self.real.new_estimate)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.real, name)
+
+
+class _WaitingFit:
+    """The trip fit while windows wait: its resets wait in the same queue."""
+
+    def __init__(self, fit: Any, queue: list[Any]) -> None:
+        self.real = fit
+        self.queue = queue
+
+    def reset(self) -> None:
+        self.queue.append(self.real.reset)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.real, name)
+
+
 class BulkSession(Session):
     """A session fed a whole log at once (`feed_frames`), once."""
+
+    _queue: list[Any]  # what waits for the model: windows and calls, in order
+    _waiting: int  # windows among them
+
+    def _estimates(self, windows: list[Window]) -> list[tuple[WindowEstimate, Published]]:
+        """The windows wait for the model (`_done`); none is given back now."""
+        if self.calibration is not None:  # the calibration's own path, a window at a time
+            return super()._estimates(windows)
+        self._queue.extend(windows)
+        self._waiting += len(windows)
+        return []
+
+    def _done(self) -> list[tuple[WindowEstimate, Published]]:
+        """Everything waiting, in order: the windows with their masses, one model call per
+        MODEL_BATCH of them."""
+        queue = self._queue
+        windows = [w for w in queue if isinstance(w, Window)]
+        mass = iter(masses(self.model, [w.x for w in windows]))
+        out = []
+        for item in queue:
+            if isinstance(item, Window):
+                out.append(self._estimate(item, next(mass)))
+            else:
+                item()
+        queue.clear()
+        self._waiting = 0
+        return out
 
     def feed_frames(
         self,
@@ -63,7 +161,15 @@ class BulkSession(Session):
         """Every window of the log with its estimate and what was published after it, in order
         (what `feed` gives message by message): only the frames where something happens are
         fed, the others counted. `before(row)` is called just before each of `before_rows` would
-        be fed (with the session as it then stands)."""
+        be fed, with the session as it then stands where a trip may end (a power cycle, or a
+        loading stop since the last call: every window before has been given); elsewhere
+        windows may still wait for the model (`loading_stops` is always up to date)."""
+        aggregator, fit = self._aggregator, self._fit
+        self._queue, self._waiting = [], 0
+        waiting = _Waiting(aggregator, self._queue)
+        self._aggregator = cast(Any, waiting)
+        self._fit = cast(Any, _WaitingFit(fit, self._queue))
+        stops = 0  # the loading stops when the queue was last done
         bulk = BulkPipeline(self.config)
         self._pipeline = cast(Any, bulk)
         events = bulk.prepare(frames)
@@ -79,11 +185,19 @@ class BulkSession(Session):
         tp = bulk.tp_rows
         for row, kind, can_id, t_s in zip(rows, kinds, ids, t[rows].tolist(), strict=True):
             if before is not None and row in hooked:
+                if row in cycles.rows or waiting.loading_stops != stops:
+                    yield from self._done()
+                    stops = waiting.loading_stops
                 before(row)
             bulk.at(row)
             cycles.row = row
             data = frames.payload(row) if row in tp else b""
             yield from self.feed(cast(can.Message, _Msg(t_s, can_id, data, kind)))
+            if self._waiting >= MODEL_BATCH or len(self._queue) >= MAX_QUEUE:
+                yield from self._done()
+                stops = waiting.loading_stops
+        yield from self._done()
+        self._aggregator, self._fit = aggregator, fit
         bulk.finish()
         self._messages += len(frames) - len(rows)
         for key, kind in (("error_frames", KIND_ERROR), ("not_j1939", KIND_OTHER)):
@@ -94,6 +208,37 @@ class BulkSession(Session):
     def loading_stops(self) -> int:
         """The loading stops recognised so far (`stats().loading_stops`, without the rest)."""
         return self._aggregator.loading_stops
+
+
+MASS_REL_TOL = 1e-9  # what the batched model's rounding may move a mass (relative)
+
+
+def difference(got: Any, want: Any, where: str = "") -> str | None:
+    """Where two results (reports, rows, stats: dataclasses, dicts, sequences, numbers) differ
+    by more than the batched model's rounding (MASS_REL_TOL, floats), else None."""
+    if dataclasses.is_dataclass(got) and not isinstance(got, type):
+        if type(got) is not type(want):
+            return f"{where}: {type(got).__name__} against {type(want).__name__}"
+        got, want = dataclasses.asdict(got), dataclasses.asdict(want)
+    if isinstance(got, dict) and isinstance(want, dict):
+        if got.keys() != want.keys():
+            return f"{where}: keys {sorted(map(str, got))} against {sorted(map(str, want))}"
+        found = (difference(got[k], want[k], f"{where}.{k}") for k in got)
+        return next((d for d in found if d is not None), None)
+    if isinstance(got, (list, tuple)) and isinstance(want, (list, tuple)):
+        if len(got) != len(want) or type(got) is not type(want):
+            return f"{where}: {len(got)} items against {len(want)}"
+        pairs = enumerate(zip(got, want, strict=True))
+        found = (difference(a, b, f"{where}[{k}]") for k, (a, b) in pairs)
+        return next((d for d in found if d is not None), None)
+    if isinstance(got, float) and isinstance(want, float):
+        if got == want or (math.isnan(got) and math.isnan(want)):
+            return None
+        if math.isclose(got, want, rel_tol=MASS_REL_TOL, abs_tol=MASS_REL_TOL):
+            return None
+    elif type(got) is type(want) and got == want:
+        return None
+    return f"{where}: {got!r} against {want!r}"
 
 
 def replay_bulk(path: str | Path, session: BulkSession) -> Replay:
@@ -109,4 +254,4 @@ def replay_bulk(path: str | Path, session: BulkSession) -> Replay:
     return report
 
 
-__all__ = ["BulkSession", "replay_bulk"]
+__all__ = ["MODEL_BATCH", "BulkSession", "difference", "masses", "replay_bulk"]
