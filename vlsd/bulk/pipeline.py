@@ -22,7 +22,9 @@ What the pipeline does per frame splits into what arrays can do and what they ca
 
 from __future__ import annotations
 
+import bisect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import cast
 
@@ -57,12 +59,24 @@ class History:
     sa: np.ndarray | list[int] = field(default_factory=list)
     first_valid: int | None = None  # the frame of the first valid value (valid_from not empty)
 
-    def record(self) -> None:
+    def recorder(self) -> Callable[[], None]:
+        """A call that records the signal's state as it stands (once per offer: the lists
+        looked up once)."""
         s = self.signal
-        cast(list, self.value).append(s.value)
-        cast(list, self.t_valid).append(s.t_valid)
-        cast(list, self.t_missing).append(s.t_missing)
-        cast(list, self.sa).append(s.sa)
+        value, t_valid, t_missing, sa = (
+            cast(list, self.value).append,
+            cast(list, self.t_valid).append,
+            cast(list, self.t_missing).append,
+            cast(list, self.sa).append,
+        )
+
+        def record() -> None:
+            value(s.value)
+            t_valid(s.t_valid)
+            t_missing(s.t_missing)
+            sa(s.sa)
+
+        return record
 
     def states(self, pos: np.ndarray, seg: np.ndarray) -> list[tuple[float, float, float, int]]:
         """The signal's (value, t_valid, t_missing, sa) after its first `pos` offers, in segment
@@ -178,14 +192,15 @@ def _observations(t: np.ndarray, dt: float) -> list[int]:
     n = len(t)
     if n == 0:
         return []
-    cummax = np.maximum.accumulate(t)
-    behind = (np.flatnonzero(t[1:] < cummax[:-1]) + 1).tolist()  # earlier than one before
+    running = np.maximum.accumulate(t)
+    behind = (np.flatnonzero(t[1:] < running[:-1]) + 1).tolist()  # earlier than one before
     times = t.tolist()
+    cummax = running.tolist()  # bisect on a list: a step costs less than a numpy call
     out = [0]
     i, b = 0, 0
     while True:
         last = times[i]
-        j = int(np.searchsorted(cummax, last + dt, side="left"))
+        j = bisect.bisect_left(cummax, last + dt)
         while b < len(behind) and behind[b] <= i:
             b += 1
         while b < len(behind) and behind[b] < j:
@@ -378,6 +393,8 @@ class BulkPipeline:
         s = signals.by_name[name]
         limit = signals.stale_s[name]
         h = History(s, idx=o.idx, seg=o.seg)
+        record = h.recorder()
+        offer = s.offer
         seg = 0
         for i, t, sa, v, k in zip(
             o.idx.tolist(), o.t.tolist(), o.sa.tolist(), o.v.tolist(), o.seg.tolist(), strict=True
@@ -385,11 +402,11 @@ class BulkPipeline:
             if k != seg:
                 s.forget()
                 seg = k
-            if s.offer(t, sa, None if v != v else v, limit) < 0:
+            if offer(t, sa, None if v != v else v, limit) < 0:
                 refused.append(i)
             if h.first_valid is None and s.valid_from:
                 h.first_valid = i
-            h.record()
+            record()
         self.histories.append(h)
 
     def _speed_loop(self, o: _Offers, refused: list[int]) -> None:
@@ -404,6 +421,7 @@ class BulkPipeline:
         if signals.wheel_slope is not None:
             touched.append(History(signals.wheel_slope, False, o.idx, o.seg))
         speed = touched[0]
+        records = [h.recorder() for h in touched]
         seg = 0
         offer = signals.offer
         for i, t, sa, v, k in zip(
@@ -416,8 +434,8 @@ class BulkPipeline:
                 refused.append(i)
             if speed.first_valid is None and speed.signal.valid_from:
                 speed.first_valid = i
-            for h in touched:
-                h.record()
+            for record in records:
+                record()
         self.histories.extend(touched)
 
     # -- what the session calls
