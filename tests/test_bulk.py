@@ -17,6 +17,7 @@ from sim_drives import Frame, pulls
 from support import REAL_LOGS_DIR
 
 from vlsd import models
+from vlsd.bulk.blf import read_blf
 from vlsd.bulk.frames import KIND_J1939, decode, read_frames
 from vlsd.bulk.pipeline import BulkPipeline
 from vlsd.bulk.replay import (
@@ -437,3 +438,45 @@ def test_what_waits_for_the_model_is_done_in_order(
     trips = bulk_log_trips(str(fleet_day), job)
     assert difference(trips, log_trips(str(fleet_day), job)) is None
     assert {t["ended_by"] for t in trips} >= {"loading stop", "end of log"}
+
+
+def blf(path: Path, msgs: list[can.Message], **writer: int) -> Path:
+    with can.BLFWriter(str(path), **writer) as out:
+        for m in msgs:
+            out.on_message_received(m)
+    return path
+
+
+BLF_CASES = {  # name: (writer options, extra message, read by arrays)
+    "zlib, small containers": ({"max_container_size": 1000}, None, True),
+    "uncompressed": ({"compression_level": 0}, None, True),
+    "error frame": ({}, can.Message(arbitration_id=0x1, is_error_frame=True), False),
+    "LOBJ in a payload": ({}, can.Message(arbitration_id=0x18FEF100, data=b"xLOBJxxx"), False),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BLF_CASES))
+def test_blf_read_as_python_can_reads_it(logs: dict[str, Path], tmp_path: Path, case: str) -> None:
+    writer, extra, by_arrays = BLF_CASES[case]
+    msgs = list(read_log(logs["quirks"]))[:3000]
+    t0 = msgs[0].timestamp
+    msgs[10:10] = [
+        can.Message(timestamp=t0, arbitration_id=0x123, is_extended_id=False, data=b"\x01\x02"),
+        can.Message(timestamp=t0, arbitration_id=0x18EA00FE, is_remote_frame=True, dlc=3),
+        can.Message(timestamp=t0 + 1e-7, arbitration_id=0x0CF00400, data=b"\x07" * 5),
+    ]
+    if extra is not None:
+        extra.timestamp = t0
+        msgs.insert(20, extra)
+    path = blf(tmp_path / "log.blf", msgs, **writer)
+    assert (read_blf(path) is not None) == by_arrays
+    counts_stream: Counter[str] = Counter()
+    want = list(read_log(path, counts_stream))
+    counts: Counter[str] = Counter()
+    frames, fmt = read_frames(path, counts)
+    assert fmt == ".blf" and counts == counts_stream and len(frames) == len(want)
+    for k, m in enumerate(want):
+        assert frames.t[k] == m.timestamp and frames.can_id[k] == m.arbitration_id
+        assert frames.payload(k) == bytes(m.data)
+        j1939 = m.is_extended_id and not m.is_error_frame and not m.is_remote_frame
+        assert (frames.kind[k] == KIND_J1939) == j1939

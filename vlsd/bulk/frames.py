@@ -8,6 +8,8 @@ line this parse does not take for certain (leading blanks, CAN FD, remote or err
 anything unusual) goes through `vlsd.logs`' own line parser, so both read every line alike.
 Other formats are read by `read_log` and put into arrays frame by frame (no faster than it).
 
+Vector BLF is read by `vlsd.bulk.blf` where it can be (python-can's reader otherwise).
+
 `decode` turns the payloads of many frames of one group into one array per signal with
 integer bit operations on the payload as a 64-bit little-endian word: the same fields, scales
 and "not available" limits as `vlsd.j1939.codec.Codec.decode_payload` (NaN where it gives None).
@@ -26,6 +28,7 @@ from typing import Any
 import can
 import numpy as np
 
+from vlsd.bulk.blf import read_blf
 from vlsd.errors import DataError
 from vlsd.j1939.codec import Group
 from vlsd.logs import CAN_ERR_FLAG, MAX_ABS_TIMESTAMP_S, _read_candump_l, log_format, read_log
@@ -360,14 +363,21 @@ def read_frames(path: str | Path, stats: Counter[str] | None = None) -> tuple[Fr
     counts: Counter[str] = stats if stats is not None else Counter()
     fmt = log_format(path)
     p = Path(path)
-    if fmt != "candump-l" or not p.is_file():
+    blf = read_blf(p) if fmt == ".blf" and p.is_file() else None
+    if blf is not None:
+        t, can_id, data, length, j1939 = blf
+        kind = np.where(j1939, KIND_J1939, KIND_OTHER).astype(np.uint8)
+        frames = Frames(t, can_id, data, length, kind)
+    elif fmt != "candump-l" or not p.is_file():
         frames = _from_rows([_row(m) for m in read_log(path, counts)])
         return frames, fmt
-    try:
-        parts = [_parse_candump_l(np.frombuffer(b, dtype=np.uint8), counts) for b in _blocks(p)]
-    except (OSError, EOFError) as exc:
-        raise DataError(f"log {path}: cannot read ({str(exc).splitlines()[0]})") from None
-    frames = _concat(parts) if parts else _from_rows([])
+    else:
+        try:
+            blocks = (np.frombuffer(b, dtype=np.uint8) for b in _blocks(p))
+            parts = [_parse_candump_l(b, counts) for b in blocks]
+        except (OSError, EOFError) as exc:
+            raise DataError(f"log {path}: cannot read ({str(exc).splitlines()[0]})") from None
+        frames = _concat(parts) if parts else _from_rows([])
     good = np.isfinite(frames.t) & (np.abs(frames.t) <= MAX_ABS_TIMESTAMP_S)
     if not good.all():
         counts["bad_timestamps"] += int((~good).sum())
