@@ -29,6 +29,15 @@ import can
 import numpy as np
 
 from vlsd.bulk.blf import read_blf
+from vlsd.bulk.text import (
+    BLANK_OR_ODD,
+    MAX_EXACT,
+    SPACE,
+    any_set,
+    decimal,
+    hex_bytes,
+    not_digits,
+)
 from vlsd.errors import DataError
 from vlsd.j1939.codec import Group
 from vlsd.logs import CAN_ERR_FLAG, MAX_ABS_TIMESTAMP_S, _read_candump_l, log_format, read_log
@@ -37,29 +46,6 @@ DATA_WIDTH = 8  # payload bytes kept in `Frames.data` (longer CAN FD payloads: `
 KIND_J1939 = 0  # an extended data frame: what the pipeline takes
 KIND_ERROR = 1  # an error frame
 KIND_OTHER = 2  # an 11-bit or remote frame (not J1939)
-MAX_EXACT = 1 << 53  # integers up to this are exact in a float64
-
-# hex digit -> value, 255 for any other byte
-_HEX = np.full(256, 255, dtype=np.uint8)
-for _c in b"0123456789":
-    _HEX[_c] = _c - ord("0")
-for _c in b"abcdef":
-    _HEX[_c] = _HEX[_c - 32] = _c - ord("a") + 10
-_SPACE = np.zeros(256, dtype=bool)
-_SPACE[list(b" \t\r\v\f")] = True
-# bytes str.split() may take for blanks besides the space (control characters, and any
-# non-ASCII byte: U+00A0 and others decode from them): a line with one goes to the line parser
-_ODD = np.zeros(256, dtype=bool)
-_ODD[:32] = True
-_ODD[0x80:] = True
-_BLANK_OR_ODD = (_ODD | (np.arange(256) == ord(" "))).astype(np.uint8)
-# two hex characters (the first in the low byte) -> their byte, 0xFFFF where either is not hex
-_HEX_PAIR = np.where(
-    (_HEX[np.arange(65536) & 0xFF] < 16) & (_HEX[np.arange(65536) >> 8] < 16),
-    (_HEX[np.arange(65536) & 0xFF].astype(np.uint16) << 4) | _HEX[np.arange(65536) >> 8],
-    0xFFFF,
-).astype(np.uint16)
-_HIGH_BYTES = 0xFF00FF00FF00FF00  # the high bytes of four 16-bit lanes
 
 
 @dataclass
@@ -157,73 +143,6 @@ def _template(line: bytes) -> tuple[int, int, int, int, int, int] | None:
 Parsed = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
-def _words(rows: np.ndarray) -> np.ndarray:
-    """uint8 (n, k) rows as little-endian 64-bit words (n, ceil(k / 8)), zeros after the end."""
-    n, k = rows.shape
-    if k % 8 or not k:
-        padded = np.zeros((n, k + 8 - k % 8), dtype=np.uint8)
-        padded[:, :k] = rows
-        rows = padded
-    return np.ascontiguousarray(rows).view("<u8")
-
-
-def _any(rows: np.ndarray, bits: int = 0xFFFFFFFFFFFFFFFF) -> np.ndarray:
-    """Per row of uint8 (n, k) values (or booleans): whether any has one of `bits` (a byte
-    mask repeated in a word) set, a 64-bit word at a time."""
-    words = _words(rows.view(np.uint8))
-    hit = np.bitwise_or.reduce(words, axis=1) if words.shape[1] > 1 else words[:, 0]
-    return (hit & np.uint64(bits)) != 0
-
-
-def _not_digits(digits: np.ndarray) -> np.ndarray:
-    """Per row of characters less "0" (uint8 (n, k), wrapped): whether one is 10 or more. A
-    byte b < 128 has its top bit set in b + 118 exactly when b >= 10 (and carries nothing into
-    the next byte); a byte of 128 or more has it already."""
-    words = _words(digits)
-    top = (words | (words + np.uint64(0x7676767676767676))) & np.uint64(0x8080808080808080)
-    return (np.bitwise_or.reduce(top, axis=1) if top.shape[1] > 1 else top[:, 0]) != 0
-
-
-def _packed(digits: np.ndarray) -> np.ndarray:
-    """Eight decimal digits per row (uint8 (n, 8), the first the most significant) as one
-    number per row (uint64): the row read as a little-endian 64-bit word, and neighbouring
-    digits, pairs, then quads combined by one multiply and shift each (SWAR)."""
-    x = _words(digits)[:, 0]
-    for radix, shift, mask in (
-        (10, 8, 0x00FF00FF00FF00FF),
-        (100, 16, 0x0000FFFF0000FFFF),
-        (10_000, 32, 0xFFFFFFFF),
-    ):
-        x = (x * np.uint64(radix) + (x >> np.uint64(shift))) & np.uint64(mask)
-    return x
-
-
-def _hex_bytes(text: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Hex text (uint8 (n, 2m)) as bytes (uint8 (n, m)), and per row whether a character is
-    not a hex digit: two characters at a time through a table of every pair."""
-    pairs = _HEX_PAIR[np.ascontiguousarray(text).view("<u2")]
-    return pairs.astype(np.uint8), _any(pairs.view(np.uint8), _HIGH_BYTES)
-
-
-def _decimal(digits: np.ndarray) -> np.ndarray:
-    """Decimal digit values per row (uint8 (n, k), the first the most significant) as int64;
-    rows of 17 digits or more as far as int64 holds them (the caller refuses those past 2^53)."""
-    n, k = digits.shape
-    width = -(-k // 8) * 8
-    if width > 16:  # one 64-bit word per 8 digits; two of them can overflow nothing
-        out = np.zeros(n, dtype=np.int64)
-        for col in range(k):
-            out = np.minimum(out, MAX_EXACT) * 10 + digits[:, col]
-        return out
-    padded = np.zeros((n, width), dtype=np.uint8)
-    padded[:, width - k :] = digits
-    words = [_packed(padded[:, w : w + 8]) for w in range(0, width, 8)]
-    out = words[0].astype(np.int64)
-    for word in words[1:]:
-        out = out * 100_000_000 + word.astype(np.int64)
-    return out
-
-
 def _by_template(rows: np.ndarray, tpl: tuple[int, int, int, int, int, int]) -> Parsed:
     """Lines of one length read by one layout (`rows`: (n, line length) bytes): (ok, t,
     can_id, data, length); `ok` is False where a line does not fit the layout."""
@@ -235,25 +154,25 @@ def _by_template(rows: np.ndarray, tpl: tuple[int, int, int, int, int, int]) -> 
     if data_end < end:
         ok &= rows[:, data_end] == ord(" ")
     elif end < rows.shape[1]:
-        ok &= _SPACE[rows[:, end]]
-    ok &= ~_any(_BLANK_OR_ODD[rows[:, close + 2 : id_space]])  # one word, nothing odd
+        ok &= SPACE[rows[:, end]]
+    ok &= ~any_set(BLANK_OR_ODD[rows[:, close + 2 : id_space]])  # one word, nothing odd
     # time = (whole * 10^d + frac) / 10^d: exact integers below 2^53, so the one rounding of
     # the division gives what float() gives for the decimal text
     digits = np.concatenate([rows[:, 1:dot], rows[:, dot + 1 : close]], axis=1) - np.uint8(48)
-    ok &= ~_not_digits(digits)
-    numerator = _decimal(digits)
+    ok &= ~not_digits(digits)
+    numerator = decimal(digits)
     ok &= numerator < MAX_EXACT
     t = numerator.astype(np.float64) / 10.0 ** (close - dot - 1)
     id_len = hash_ - id_space - 1
     hex_id = np.full((n, 8), ord("0"), dtype=np.uint8)  # the identifier, zeros before
     hex_id[:, 8 - id_len :] = rows[:, id_space + 1 : hash_]
-    id_bytes, bad = _hex_bytes(hex_id)
+    id_bytes, bad = hex_bytes(hex_id)
     ok &= ~bad
     can_id = id_bytes.view(">u4")[:, 0].astype(np.int64)
     ok &= (can_id & CAN_ERR_FLAG) == 0  # error frames: the line parser
     nbytes = (data_end - hash_ - 1) // 2
     data = np.full((n, DATA_WIDTH), 0xFF, dtype=np.uint8)
-    data[:, :nbytes], bad = _hex_bytes(rows[:, hash_ + 1 : data_end])
+    data[:, :nbytes], bad = hex_bytes(rows[:, hash_ + 1 : data_end])
     ok &= ~bad
     return ok, t, can_id, data, np.full(n, nbytes, dtype=np.int64)
 
