@@ -41,6 +41,10 @@ RULES: Mapping[str, AggregateConfig] = {
     "fused, 2 sigmas": replace(DEFAULT, agreement_sigmas=2.0),
     "fused, 2 sigmas, fit floor 3 %": replace(DEFAULT, agreement_sigmas=2.0, fit_floor_pct=3.0),
     "fit": replace(DEFAULT, published_from="fit"),
+    "fused, speed term": replace(DEFAULT, fit=replace(DEFAULT.fit, speed_term=True)),
+    "fit, speed term": replace(
+        DEFAULT, published_from="fit", fit=replace(DEFAULT.fit, speed_term=True)
+    ),
     "network": replace(DEFAULT, published_from="network"),
     "network, no grade rule (the paper's)": AggregateConfig(
         published_from="network", activation=ActivationRule(max_grade_pct=math.inf)

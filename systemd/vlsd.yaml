@@ -121,11 +121,13 @@ aggregation:
   network_floor_pct: 0.5
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds
   # of gated driving; the accelerometer's fit once it has min_accelerometer_share of the
-  # seconds (else the wheel speed's, grade not measured).
+  # seconds (else the wheel speed's, grade not measured). speed_term: the fit takes a term in
+  # the speed as well as the intercept, for a steady wind's share of the drag (rho CdA w v).
   fit:
     max_se_pct: 1.0
     min_seconds: 20
     min_accelerometer_share: 0.5
+    speed_term: true
   # Distinct windows (ending min_separation_s apart) needed before a mass is published.
   min_windows: 3
   # Windows ending this many seconds apart count as distinct (10 s windows: 10 shares no sample).

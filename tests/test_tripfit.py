@@ -26,19 +26,39 @@ def _torque_for(fit: TripFit, force_n: np.ndarray, speed: np.ndarray, rpm: np.nd
     return out
 
 
-def _drive(mass_kg, seconds=400, grade_pct=3.0, wind_force_n=0.0, offset=0.0, seed=0):
+def _drive(
+    mass_kg,
+    seconds=400,
+    grade_pct=3.0,
+    wind_force_n=0.0,
+    offset=0.0,
+    seed=0,
+    head_wind_mps=0.0,
+    pulls=False,
+):
     """Gated samples of a truck on rolling hills: rows in FEATURES order and (wheel slope,
-    accelerometer) — the balance of vlsd.tripfit exactly, plus sensor noise."""
+    accelerometer) — the balance of vlsd.tripfit exactly, plus sensor noise. A head wind adds
+    its drag beyond the still air's, rho CdA (w v + w^2 / 2). `pulls`: 20-s pulls from 18 m/s
+    whose acceleration falls as the speed rises, as a truck's does (the braking and the gear
+    changes between them are what the gate leaves out)."""
     rng = np.random.default_rng(seed)
     fit = TripFit()
     n = int(seconds / DT)
     t = np.arange(n) * DT
-    a = 0.25 * np.sin(2 * np.pi * t / 37.0) + 0.1 * np.sin(2 * np.pi * t / 11.0)
-    speed = 22.0 + np.cumsum(a) * DT
+    if pulls:
+        into = t % 20.0
+        a = 0.55 - 0.02 * into + 0.1 * np.sin(2 * np.pi * t / 7.0)
+        per = round(20.0 / DT)
+        speed = np.concatenate([18.0 + np.cumsum(a[k : k + per]) * DT for k in range(0, n, per)])
+    else:
+        a = 0.25 * np.sin(2 * np.pi * t / 37.0) + 0.1 * np.sin(2 * np.pi * t / 11.0)
+        speed = 22.0 + np.cumsum(a) * DT
     sin_grade = grade_pct / 100.0 * np.sin(2 * np.pi * t / 45.0)
     p = REFERENCE_TRUCK
     rpm = speed * gear_rpm_per_mps(p.gear_ratios, p.final_drive, p.wheel_radius_m)[p.top_gear - 1]
     mu = 0.006
+    rho_cda = p.air_density_kgpm3 * p.cda_m2
+    wind_force_n = wind_force_n + rho_cda * head_wind_mps * (speed + head_wind_mps / 2.0)
     force = fit.model.m_rot * a + mass_kg * (a + G * sin_grade + G * mu) + wind_force_n
     torque = _torque_for(fit, force, speed, rpm)
     x = np.zeros((n, len(FEATURES)))
@@ -59,7 +79,8 @@ def _feed(fit: TripFit, t, x, aux, window=100, hop=10):
 def test_sums_recover_an_exact_line() -> None:
     sums = _Sums()
     for s in np.linspace(-0.5, 0.5, 50):
-        sums.add(s, s, 9000.0 * s + 700.0)
+        z = np.array((s, 1.0))
+        sums.add(z, z, 9000.0 * s + 700.0)
     solved = sums.solve()
     assert solved is not None
     m, d, se = solved
@@ -78,6 +99,27 @@ def test_hills_wind_and_accelerometer_offset_move_only_the_intercept() -> None:
     # the intercept holds wind, rolling resistance and the offset: 800 + m (g mu - offset)
     assert est.intercept_n == pytest.approx(800.0 + 9400.0 * (G * 0.006 - 0.05), abs=150.0)
     assert fit.publishable(est)
+
+
+def test_the_speed_term_takes_a_steady_winds_share_of_the_drag() -> None:
+    # in pulls the acceleration falls as the speed rises, so a wind's drag, which goes with the
+    # speed, leans on the slope unless the fit has a term in the speed
+    masses: dict[tuple[float, bool], float] = {}
+    for wind in (0.0, -5.0, 5.0):  # still air, 5 m/s tail and head wind
+        t, x, aux = _drive(9400.0, head_wind_mps=wind, pulls=True)
+        for term in (False, True):
+            fit = TripFit(config=TripFitConfig(speed_term=term))
+            _feed(fit, t, x, aux)
+            est = fit.estimate()
+            assert est is not None
+            masses[wind, term] = est.mass_kg
+    # with the term, the wind's drag (linear in the speed, plus a constant) drops out exactly
+    assert masses[-5.0, True] == pytest.approx(masses[0.0, True], rel=1e-6)
+    assert masses[5.0, True] == pytest.approx(masses[0.0, True], rel=1e-6)
+    assert masses[0.0, True] == pytest.approx(9400.0, rel=0.015)
+    # without it, a 5 m/s wind moves the mass by more than 3 %
+    assert abs(masses[-5.0, False] - 9400.0) > 0.03 * 9400.0
+    assert abs(masses[5.0, False] - 9400.0) > 0.03 * 9400.0
 
 
 def test_overlapping_windows_count_each_sample_once() -> None:
@@ -148,6 +190,10 @@ def test_fused_weighs_both_where_they_agree() -> None:
     p = agg.current()
     assert p.source == "both"
     assert 9000.0 < (p.mass_kg or 0.0) < 9060.0
+    # the fit's variance counts its floor (fit_floor_pct 1.5 %: the torque-map error its standard
+    # error does not show), the network's its own (0.5 %): the network's median (9,005 kg)
+    # weighs 0.92, so the mix is 9,009.6 kg (by the standard error alone it would be 9,024.8)
+    assert (p.mass_kg or 0.0) == pytest.approx(9009.6, abs=0.5)
 
 
 def test_published_from_network_and_fit_ignore_the_other() -> None:

@@ -179,7 +179,8 @@ class AggregateConfig:
     agreement_max_se_pct: float = 3.0
     fit_floor_pct: float = 1.5
     # "fused": where the two agree, the network's estimate counts with its spread and this
-    # share of the mass as its standard deviation, against the fit's standard error
+    # share of the mass as its standard deviation, against the fit's standard error and
+    # fit_floor_pct
     network_floor_pct: float = 0.5
 
     def __post_init__(self) -> None:
@@ -341,9 +342,11 @@ class Aggregator:
         assert estimate is not None and spread is not None
         if not fit_ok:
             return estimate, spread, "network"
-        # both, weighted by their variances; the network's has a floor (its model error)
+        # both, weighted by their variances; each has a floor for the error its spread or
+        # standard error does not show (the network's model error; the fit's driveline and
+        # torque-map error, the same floor the agreement test allows it)
         var_n = spread**2 + (cfg.network_floor_pct / 100.0 * estimate) ** 2
-        var_f = fit.se_kg**2
+        var_f = fit.se_kg**2 + (cfg.fit_floor_pct / 100.0 * fit.mass_kg) ** 2
         w = var_f / (var_n + var_f)
         return w * estimate + (1 - w) * fit.mass_kg, math.sqrt(var_n * w), "both"
 

@@ -451,6 +451,7 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
         min_accelerometer_share=f.real(
             "min_accelerometer_share", d_f.min_accelerometer_share, 0.0, 1.0
         ),
+        speed_term=f.boolean("speed_term", d_f.speed_term),
     )
     f.done()
     values: dict[str, Any] = {

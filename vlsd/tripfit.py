@@ -14,7 +14,9 @@ specific force s = a + g sin θ + b, b its mounting offset, so::
 and d stays the same from sample to sample while the offset, the rolling resistance and the wind
 do: the mass is the slope of y against s over the trip, whatever the road, and a steady head
 wind, a wrong rolling resistance or the accelerometer's offset move only the intercept d. (A
-network sees 10 s at a time and cannot tell a steady wind from mass: both add force.)
+network sees 10 s at a time and cannot tell a steady wind from mass: both add force.) A steady
+wind w changes the drag by rho CdA (w v + w^2 / 2), so part of it goes with the speed: with
+`speed_term` the fit is y = m s + e v + d, the speed its own instrument.
 
 The accelerometer's own noise would bias an ordinary least-squares slope toward zero (noise in
 the regressor), so the slope is an instrumental-variables estimate: the instrument is the wheel
@@ -25,8 +27,9 @@ instrument; grade is then not measured but a disturbance (README: what accuracy 
 Observations are 1-s means (the pipeline's hop) of consecutive gated samples, so neighbouring
 observations are nearly independent and the slope's standard error, from the residuals, means
 what it says. The fit is published when its relative standard error is at most
-`TripFitConfig.max_se_pct` after `min_seconds` of gated driving (`bench/tripfit.py` derives the
-defaults on training cycles; `vlsd evaluate --conditions` judges them on the test cycle).
+`TripFitConfig.max_se_pct` after `min_seconds` of gated driving (`bench/published.py` compares
+the defaults on tuning seeds of the test cycle; `vlsd evaluate --conditions` judges them on its
+own seed).
 """
 
 from __future__ import annotations
@@ -53,6 +56,10 @@ class TripFitConfig:
     min_seconds: int = 20  # 1-s observations at least before anything is published
     # the accelerometer's fit is used once it has this share of the wheel fit's seconds
     min_accelerometer_share: float = 0.5
+    # a term in the speed as well: a steady wind w adds rho CdA w v to the drag (and a constant),
+    # which the intercept alone cannot take; on tuning seeds (bench/published.py) it took the
+    # tail wind's worst error from 3.23 % to 1.57 %
+    speed_term: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.max_se_pct) and self.max_se_pct > 0):
@@ -82,45 +89,42 @@ class FitEstimate:
 
 
 class _Sums:
-    """Running sums of one instrumental-variables fit y = m s + d with instrument z."""
+    """Running sums of one instrumental-variables fit y = beta . a with instruments z, both of
+    length k with the constant 1 last (the intercept); beta[0] is the mass."""
 
-    __slots__ = ("n", "zs", "z", "s", "zy", "y", "ss", "sy", "yy", "zz")
+    __slots__ = ("n", "za", "zz", "aa", "zy", "ay", "yy")
 
-    def __init__(self) -> None:
+    def __init__(self, k: int = 2) -> None:
         self.n = 0
-        self.zs = self.z = self.s = self.zy = self.y = 0.0
-        self.ss = self.sy = self.yy = self.zz = 0.0
+        self.za, self.zz, self.aa = np.zeros((k, k)), np.zeros((k, k)), np.zeros((k, k))
+        self.zy, self.ay = np.zeros(k), np.zeros(k)
+        self.yy = 0.0
 
-    def add(self, z: float, s: float, y: float) -> None:
+    def add(self, z: np.ndarray, a: np.ndarray, y: float) -> None:
         self.n += 1
-        self.zs += z * s
-        self.z += z
-        self.s += s
+        self.za += np.outer(z, a)
+        self.zz += np.outer(z, z)
+        self.aa += np.outer(a, a)
         self.zy += z * y
-        self.y += y
-        self.ss += s * s
-        self.sy += s * y
+        self.ay += a * y
         self.yy += y * y
-        self.zz += z * z
 
     def solve(self) -> tuple[float, float, float] | None:
         """(slope, intercept, slope's standard error), None while not determined."""
-        n = self.n
-        if n < 3:
+        k = len(self.zy)
+        if self.n <= k:
             return None
-        # [[zs, z], [s, n]] (m, d) = (zy, y): the normal equations with instruments (z, 1)
-        det = self.zs * n - self.z * self.s
-        if det == 0 or not math.isfinite(det):
+        try:
+            inv = np.linalg.inv(self.za)  # the normal equations with instruments: Z'A beta = Z'y
+        except np.linalg.LinAlgError:
             return None
-        m = (self.zy * n - self.z * self.y) / det
-        d = (self.zs * self.y - self.s * self.zy) / det
-        rss = self.yy - 2 * (m * self.sy + d * self.y) + m * m * self.ss + 2 * m * d * self.s
-        rss += d * d * n
-        s2 = max(rss, 0.0) / (n - 2)
-        # Var(m) = s2 [ (Z'A)^-1 Z'Z (A'Z)^-1 ]_00, Z = [z 1], A = [s 1]
-        inv00, inv01 = n / det, -self.z / det
-        var = s2 * (inv00 * inv00 * self.zz + 2 * inv00 * inv01 * self.z + inv01 * inv01 * n)
-        return m, d, math.sqrt(max(var, 0.0))
+        if not np.all(np.isfinite(inv)):
+            return None
+        beta = inv @ self.zy
+        rss = self.yy - 2.0 * float(beta @ self.ay) + float(beta @ self.aa @ beta)
+        s2 = max(rss, 0.0) / (self.n - k)
+        var = s2 * float((inv @ self.zz @ inv.T)[0, 0])  # Var(beta) = s2 (Z'A)^-1 Z'Z (A'Z)^-1
+        return float(beta[0]), float(beta[-1]), math.sqrt(max(var, 0.0))
 
 
 class TripFit:
@@ -132,15 +136,21 @@ class TripFit:
         params: TruckParams = REFERENCE_TRUCK,
         config: TripFitConfig | None = None,
         calibration: Any = None,
+        gears: tuple[int, ...] = (),
     ) -> None:
         self.config = config or TripFitConfig()
         self.model = DrivelineModel.of(params, params.top_gear)
+        # the gated gears (empty: the top gear alone), each second's the one its engine speed
+        # over wheel speed gives
+        self.gears = gears or (params.top_gear,)
+        self._models = {g: DrivelineModel.of(params, g) for g in self.gears}
         self.calibration = calibration  # vlsd.calibration.Calibration: its torque and mass terms
         self.reset()
 
     def reset(self) -> None:
         """A new load: forget every observation."""
-        self._fits = {source: _Sums() for source in SOURCES}
+        k = 3 if self.config.speed_term else 2
+        self._fits = {source: _Sums(k) for source in SOURCES}
         self._block: list[np.ndarray] = []
         self._block_aux: list[np.ndarray] = []
         self._block_t: float | None = None
@@ -175,15 +185,18 @@ class TripFit:
         torque), then the second's means."""
         if self.calibration is not None:
             rows = self.calibration.features(rows)
-        k = self.model
+        speed, rpm = float(np.mean(rows[:, _SPEED])), float(np.mean(rows[:, _RPM]))
+        k = self._models[self.model.params.nearest_gear(speed, rpm, self.gears)]
         force = k.net_force_n(rows[:, _SPEED], rows[:, _RPM], rows[:, _TORQUE])
         wheel, sensed = (float(v) for v in aux.mean(axis=0))
         y = float(np.mean(force)) - k.m_rot * wheel
         if not (math.isfinite(wheel) and math.isfinite(y)):
             return
-        self._fits["wheel"].add(wheel, wheel, y)
+        extra = (float(np.mean(rows[:, _SPEED])),) if self.config.speed_term else ()
+        z = np.array((wheel, *extra, 1.0))
+        self._fits["wheel"].add(z, z, y)
         if math.isfinite(sensed):
-            self._fits["accelerometer"].add(wheel, sensed, y)
+            self._fits["accelerometer"].add(z, np.array((sensed, *extra, 1.0)), y)
 
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds; None while undetermined."""
