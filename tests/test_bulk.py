@@ -17,6 +17,7 @@ from sim_drives import Frame, pulls
 from support import REAL_LOGS_DIR
 
 from vlsd import models
+from vlsd.bulk.asc import read_asc
 from vlsd.bulk.blf import read_blf
 from vlsd.bulk.frames import KIND_J1939, decode, read_frames
 from vlsd.bulk.pipeline import BulkPipeline
@@ -440,43 +441,98 @@ def test_what_waits_for_the_model_is_done_in_order(
     assert {t["ended_by"] for t in trips} >= {"loading stop", "end of log"}
 
 
-def blf(path: Path, msgs: list[can.Message], **writer: int) -> Path:
-    with can.BLFWriter(str(path), **writer) as out:
+def written(path: Path, msgs: list[can.Message], **writer: int) -> Path:
+    """The messages written by python-can's writer for the suffix (gzipped for .gz)."""
+    plain = path.with_suffix("") if path.suffix == ".gz" else path
+    make = {".blf": can.BLFWriter, ".asc": can.ASCWriter}[plain.suffix]
+    with make(str(plain), **writer) as out:
         for m in msgs:
             out.on_message_received(m)
+    if plain != path:
+        path.write_bytes(gzip.compress(plain.read_bytes()))
     return path
 
 
-BLF_CASES = {  # name: (writer options, extra message, read by arrays)
-    "zlib, small containers": ({"max_container_size": 1000}, None, True),
-    "uncompressed": ({"compression_level": 0}, None, True),
-    "error frame": ({}, can.Message(arbitration_id=0x1, is_error_frame=True), False),
-    "LOBJ in a payload": ({}, can.Message(arbitration_id=0x18FEF100, data=b"xLOBJxxx"), False),
+ERROR = can.Message(arbitration_id=0x1, is_error_frame=True)
+REMOTE = can.Message(arbitration_id=0x18EA00FE, is_remote_frame=True, dlc=3)
+LOBJ = can.Message(arbitration_id=0x18FEF100, data=b"xLOBJxxx")
+FAST_CASES = {  # name: (file, writer options, extra message, read by arrays)
+    "blf, small containers": ("log.blf", {"max_container_size": 1000}, REMOTE, True),
+    "blf uncompressed": ("log.blf", {"compression_level": 0}, None, True),
+    "blf, an error frame": ("log.blf", {}, ERROR, False),
+    "blf, LOBJ in a payload": ("log.blf", {}, LOBJ, False),
+    "asc": ("log.asc", {}, None, True),
+    "asc gzipped": ("log.asc.gz", {}, None, True),
+    "asc, an error frame": ("log.asc", {}, ERROR, False),
+    "asc, a remote frame": ("log.asc", {}, REMOTE, False),
 }
 
 
-@pytest.mark.parametrize("case", sorted(BLF_CASES))
-def test_blf_read_as_python_can_reads_it(logs: dict[str, Path], tmp_path: Path, case: str) -> None:
-    writer, extra, by_arrays = BLF_CASES[case]
+@pytest.mark.parametrize("case", sorted(FAST_CASES))
+def test_blf_and_asc_read_as_python_can_reads_them(
+    logs: dict[str, Path], tmp_path: Path, case: str
+) -> None:
+    name, writer, extra, by_arrays = FAST_CASES[case]
     msgs = list(read_log(logs["quirks"]))[:3000]
     t0 = msgs[0].timestamp
     msgs[10:10] = [
         can.Message(timestamp=t0, arbitration_id=0x123, is_extended_id=False, data=b"\x01\x02"),
-        can.Message(timestamp=t0, arbitration_id=0x18EA00FE, is_remote_frame=True, dlc=3),
         can.Message(timestamp=t0 + 1e-7, arbitration_id=0x0CF00400, data=b"\x07" * 5),
+        can.Message(timestamp=t0 + 2e-7, arbitration_id=0x0CF00400, data=b""),
     ]
     if extra is not None:
         extra.timestamp = t0
         msgs.insert(20, extra)
-    path = blf(tmp_path / "log.blf", msgs, **writer)
-    assert (read_blf(path) is not None) == by_arrays
+    path = written(tmp_path / name, msgs, **writer)
+    fast = read_asc(path) if ".asc" in name else read_blf(path)
+    assert (fast is not None) == by_arrays
     counts_stream: Counter[str] = Counter()
     want = list(read_log(path, counts_stream))
     counts: Counter[str] = Counter()
-    frames, fmt = read_frames(path, counts)
-    assert fmt == ".blf" and counts == counts_stream and len(frames) == len(want)
+    frames, _ = read_frames(path, counts)
+    assert counts == counts_stream and len(frames) == len(want) > 3000
     for k, m in enumerate(want):
         assert frames.t[k] == m.timestamp and frames.can_id[k] == m.arbitration_id
         assert frames.payload(k) == bytes(m.data)
         j1939 = m.is_extended_id and not m.is_error_frame and not m.is_remote_frame
         assert (frames.kind[k] == KIND_J1939) == j1939
+
+
+ASC_HEAD = (
+    "date Tue Dec 15 16:39:21.943 2026\nbase hex  timestamps absolute\ninternal events logged\n"
+    "Begin Triggerblock Sat Dec 06 05:46:40.0 2025\n 0.000000 Start of measurement\n"
+)
+ASC_LINES = (
+    " 0.000100 1  18FEF100x       Rx   d 8 00 11 22 33 44 55 66 77\n"
+    " 0.000200 1  18FEF100x       Rx   d 2 01 02 03 04 05 06 07 08\n"  # the DLC's bytes only
+    " 0.000300 1  0CF00400X       Tx   d 4 aa bb cc dd\n"
+    " 0.000400 2  123             Rx   d 1 0F\n"
+    "   0.000500 1  18FEF100x       Rx   d 8 00 11 22 33 44 55 66 77\n"
+    "// a comment\n"
+    " 0.000600 1  18FEF100x       Rx   d F 00 11 22 33 44 55 66 77\n"  # DLC 15: 8 bytes here
+    "12.000700 1  18FEF100x       Rx   d 0\n"
+)
+
+
+@pytest.mark.parametrize(
+    "extra, by_arrays",
+    [
+        ("", True),
+        (" 0.000800 1  18FEF100x       Rx   d 8 00 11\n", False),  # fewer bytes than its DLC
+        (" 0.000800 1  18FEF100x\tRx   d 1 00\n", False),  # a tab
+        ("Begin Triggerblock Sat Dec 06 05:46:41.0 2025\n", False),  # a second start time
+    ],
+)
+def test_asc_lines_read_as_python_can_reads_them(
+    extra: str, by_arrays: bool, tmp_path: Path
+) -> None:
+    path = tmp_path / "hand.asc"
+    path.write_text(ASC_HEAD + ASC_LINES + extra + ASC_LINES + "End TriggerBlock\n")
+    assert (read_asc(path) is not None) == by_arrays
+    want = list(read_log(path))
+    frames, _ = read_frames(path)
+    assert len(frames) == len(want) >= 14
+    for k, m in enumerate(want):
+        assert frames.t[k] == m.timestamp and frames.can_id[k] == m.arbitration_id
+        assert frames.payload(k) == bytes(m.data)
+        assert (frames.kind[k] == KIND_J1939) == m.is_extended_id

@@ -8,7 +8,8 @@ line this parse does not take for certain (leading blanks, CAN FD, remote or err
 anything unusual) goes through `vlsd.logs`' own line parser, so both read every line alike.
 Other formats are read by `read_log` and put into arrays frame by frame (no faster than it).
 
-Vector BLF is read by `vlsd.bulk.blf` where it can be (python-can's reader otherwise).
+Vector BLF and ASC are read by `vlsd.bulk.blf` and `vlsd.bulk.asc` where they can be (python-can's
+readers otherwise).
 
 `decode` turns the payloads of many frames of one group into one array per signal with
 integer bit operations on the payload as a 64-bit little-endian word: the same fields, scales
@@ -28,6 +29,7 @@ from typing import Any
 import can
 import numpy as np
 
+from vlsd.bulk.asc import read_asc
 from vlsd.bulk.blf import read_blf
 from vlsd.bulk.text import (
     BLANK_OR_ODD,
@@ -37,6 +39,7 @@ from vlsd.bulk.text import (
     decimal,
     hex_bytes,
     not_digits,
+    read_layouts,
 )
 from vlsd.errors import DataError
 from vlsd.j1939.codec import Group
@@ -177,57 +180,20 @@ def _by_template(rows: np.ndarray, tpl: tuple[int, int, int, int, int, int]) -> 
     return ok, t, can_id, data, np.full(n, nbytes, dtype=np.int64)
 
 
-MAX_LAYOUTS = 16  # line layouts tried per line length before the line parser takes the rest
-
-
 def _parse_candump_l(buf: np.ndarray, counts: Counter[str]) -> Frames:
     """candump -L lines in `buf`: lines of the usual layouts by arrays (grouped by length and
     layout), the others by the line parser of `vlsd.logs`, each frame in its line's place."""
-    n_buf = len(buf)
-    if n_buf == 0:
-        return _from_rows([])
-    newline = np.flatnonzero(buf == 10)
-    starts = np.concatenate(([0], newline + 1))
-    ends = np.append(newline, n_buf)
-    if starts[-1] == n_buf:  # nothing after the last newline
-        starts, ends = starts[:-1], ends[:-1]
-    lengths = ends - starts
-    raw = buf.tobytes()
-    longest = max(int(lengths.max()), 1)
-    padded = np.concatenate([buf, np.zeros(longest, dtype=np.uint8)])
-    window = np.lib.stride_tricks.sliding_window_view(padded, longest)
+    lines = read_layouts(buf, _template, _by_template)
     parts: list[Frames] = []
     lines_of: list[np.ndarray] = []
-    left: list[np.ndarray] = []
-    order = np.argsort(lengths, kind="stable")
-    for group in np.split(order, np.flatnonzero(np.diff(lengths[order])) + 1):
-        size = int(lengths[group[0]])
-        if len(group) == len(starts) and n_buf == len(starts) * (size + 1):
-            rows = buf.reshape(len(starts), size + 1)[:, :size]  # every line alike: no copy
-        else:
-            rows = window[starts[group], :size]
-        for _ in range(MAX_LAYOUTS):
-            tpl = _template(raw[starts[group[0]] : ends[group[0]]])
-            if tpl is None:
-                break
-            ok, t, can_id, data, length = _by_template(rows, tpl)
-            if not ok.any():
-                break
-            kind = KIND_J1939 if tpl[3] - tpl[2] - 1 > 3 else KIND_OTHER
-            n_ok = int(ok.sum())
-            parts.append(
-                Frames(t[ok], can_id[ok], data[ok], length[ok], np.full(n_ok, kind, np.uint8))
-            )
-            lines_of.append(group[ok])
-            group, rows = group[~ok], rows[~ok]
-            if not len(group):
-                break
-        left.append(group)
+    for taken, tpl, (t, can_id, data, length) in lines.taken:
+        kind = KIND_J1939 if tpl[3] - tpl[2] - 1 > 3 else KIND_OTHER
+        parts.append(Frames(t, can_id, data, length, np.full(len(t), kind, np.uint8)))
+        lines_of.append(taken)
     rows_slow: list[tuple[float, int, bytes, int]] = []
     line_slow: list[int] = []
-    for k in np.sort(np.concatenate(left)).tolist():
-        line = raw[starts[k] : ends[k]].decode("utf-8", errors="replace")
-        for msg in _read_candump_l([line], counts):
+    for k in lines.left.tolist():
+        for msg in _read_candump_l([lines.line(k)], counts):
             rows_slow.append(_row(msg))
             line_slow.append(k)
     if rows_slow:
@@ -235,7 +201,7 @@ def _parse_candump_l(buf: np.ndarray, counts: Counter[str]) -> Frames:
         lines_of.append(np.array(line_slow, dtype=np.int64))
     if not parts:
         return _from_rows([])
-    if len(parts) == 1 and len(lines_of[0]) == len(starts):  # all in one layout, in order
+    if len(parts) == 1 and len(lines_of[0]) == len(lines.starts):  # one layout, in order
         return parts[0]
     return _take(_concat(parts), np.argsort(np.concatenate(lines_of), kind="stable"))
 
@@ -282,9 +248,10 @@ def read_frames(path: str | Path, stats: Counter[str] | None = None) -> tuple[Fr
     counts: Counter[str] = stats if stats is not None else Counter()
     fmt = log_format(path)
     p = Path(path)
-    blf = read_blf(p) if fmt == ".blf" and p.is_file() else None
-    if blf is not None:
-        t, can_id, data, length, j1939 = blf
+    readers = {".blf": read_blf, ".asc": read_asc}
+    arrays = readers[fmt](p) if fmt in readers and p.is_file() else None
+    if arrays is not None:
+        t, can_id, data, length, j1939 = arrays
         kind = np.where(j1939, KIND_J1939, KIND_OTHER).astype(np.uint8)
         frames = Frames(t, can_id, data, length, kind)
     elif fmt != "candump-l" or not p.is_file():

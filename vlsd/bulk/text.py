@@ -8,6 +8,10 @@ table of every pair, checks of a row as one word's bits.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
 MAX_EXACT = 1 << 53  # integers up to this are exact in a float64
@@ -99,4 +103,68 @@ def decimal(digits: np.ndarray) -> np.ndarray:
     out = words[0].astype(np.int64)
     for word in words[1:]:
         out = out * 100_000_000 + word.astype(np.int64)
+    return out
+
+
+MAX_LAYOUTS = 16  # line layouts tried per line length before the rest is left to a line parser
+
+
+@dataclass
+class Layouts:
+    """A text's lines (`starts`, `ends` in `raw`) read by layouts: per layout found, the lines
+    it took and the fields of each (`taken`); the lines none took, in order (`left`)."""
+
+    raw: bytes
+    starts: np.ndarray
+    ends: np.ndarray
+    taken: list[tuple[np.ndarray, Any, tuple[np.ndarray, ...]]]
+    left: np.ndarray
+
+    def line(self, k: int) -> str:
+        return self.raw[self.starts[k] : self.ends[k]].decode("utf-8", errors="replace")
+
+
+def read_layouts(
+    buf: np.ndarray,
+    layout_of: Callable[[bytes], Any | None],
+    parse: Callable[[np.ndarray, Any], tuple[np.ndarray, ...]],
+) -> Layouts:
+    """The lines of `buf` grouped by length; in each group the layout of its first line not
+    yet taken (`layout_of`: None for a line it does not read) is applied to all its lines by
+    arrays (`parse(rows, layout)`: (ok, field, ...), a row per line), up to MAX_LAYOUTS."""
+    n_buf = len(buf)
+    newline = np.flatnonzero(buf == 10)
+    starts = np.concatenate(([0], newline + 1))
+    ends = np.append(newline, n_buf)
+    if starts[-1] == n_buf:  # nothing after the last newline
+        starts, ends = starts[:-1], ends[:-1]
+    raw = buf.tobytes()
+    out = Layouts(raw, starts, ends, [], np.empty(0, np.int64))
+    if not len(starts):
+        return out
+    lengths = ends - starts
+    longest = max(int(lengths.max()), 1)
+    padded = np.concatenate([buf, np.zeros(longest, dtype=np.uint8)])
+    window = np.lib.stride_tricks.sliding_window_view(padded, longest)
+    left: list[np.ndarray] = []
+    order = np.argsort(lengths, kind="stable")
+    for group in np.split(order, np.flatnonzero(np.diff(lengths[order])) + 1):
+        size = int(lengths[group[0]])
+        if len(group) == len(starts) and n_buf == len(starts) * (size + 1):
+            rows = buf.reshape(len(starts), size + 1)[:, :size]  # every line alike: no copy
+        else:
+            rows = window[starts[group], :size]
+        for _ in range(MAX_LAYOUTS):
+            layout = layout_of(raw[starts[group[0]] : ends[group[0]]])
+            if layout is None:
+                break
+            ok, *fields = parse(rows, layout)
+            if not ok.any():
+                break
+            out.taken.append((group[ok], layout, tuple(f[ok] for f in fields)))
+            group, rows = group[~ok], rows[~ok]
+            if not len(group):
+                break
+        left.append(group)
+    out.left = np.sort(np.concatenate(left))
     return out
