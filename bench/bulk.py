@@ -1,13 +1,14 @@
-"""Frames per second per core on candump -L: python-can's LogReader, vlsd's streaming replay and
-the bulk path (vlsd.bulk), in the same run on the same logs.
+"""Frames per second per core: python-can's LogReader, vlsd's streaming replay and the bulk path
+(vlsd.bulk), in the same run on the same logs, as candump -L and as Vector BLF and ASC.
 
     .venv/bin/python bench/bulk.py [--seconds 600] [--real PATH ...] [--repeat 3]
-        [--json out/bench-bulk.json]
+        [--formats candump-l blf asc] [--json out/bench-bulk.json]
 
 Logs: a simulated drive (the reference truck at 70 km/h with its background groups, `--seconds`
 of bus time, written as candump -L) and the real captures given (default: the 401 s CSS
-Electronics capture when it is there). Per log and path, the CPU time of this process
-(`time.process_time`, the median of `--repeat` runs):
+Electronics capture when it is there), each also written by python-can's BLF and ASC writers
+(`--formats`). Per log and path, the CPU time of this process (`time.process_time`, the median of
+`--repeat` runs):
 
 - python-can: `can.LogReader` over the file, nothing done with the messages;
 - vlsd reader: `vlsd.logs.read_log`, the streaming path's reader alone;
@@ -70,6 +71,34 @@ def cpu(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
     return statistics.median(times), out
 
 
+FORMATS = {"candump-l": ".log", "blf": ".blf", "asc": ".asc"}
+
+
+def written(source: Path, path: Path) -> Path:
+    """The candump -L log `source` as `path`'s format (python-can's writer; candump: itself)."""
+    if path.suffix == ".log":
+        return source
+    with can.Logger(str(path)) as out:
+        for msg in read_log(source):
+            out.on_message_received(msg)
+    return path
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    """The figures as a Markdown table: frames per CPU second, per log, format and path."""
+    head = "| log | format | frames | python-can | vlsd reader | stream | bulk | bulk read | "
+    head += "bulk prepare | bulk rest | model (bulk) |\n" + "|---" * 11 + "|\n"
+    lines = []
+    for row in rows:
+        rate, cpu_s = row["frames_per_cpu_s"], row["cpu_s"]
+        cells = [Path(row["log"]).name, row["format"], f"{row['frames']:,}"]
+        cells += [f"{rate[k]:,}" for k in ("python_can", "vlsd_reader", "stream", "bulk")]
+        cells += [f"{rate[k]:,}" for k in ("bulk_read", "bulk_prepare", "bulk_rest")]
+        cells.append(f"{cpu_s['model_bulk']:.3f} s")
+        lines.append("| " + " | ".join(cells) + " |")
+    return head + "\n".join(lines)
+
+
 def python_can(path: Path) -> int:
     with can.LogReader(str(path)) as reader:
         return sum(1 for _ in reader)
@@ -130,6 +159,7 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=600.0, help="simulated bus time")
     parser.add_argument("--real", nargs="*", type=Path, help="real candump -L captures")
     parser.add_argument("--repeat", type=int, default=3, help="runs per path (median)")
+    parser.add_argument("--formats", nargs="+", default=list(FORMATS), choices=list(FORMATS))
     parser.add_argument("--json", default="out/bench-bulk.json")
     args = parser.parse_args()
     config = PipelineConfig.for_model(read_metadata(models.shipped()), reference_torque_nm=None)
@@ -141,21 +171,26 @@ def main() -> None:
         write_log(
             sim, list(ManoeuvreRun(spec, Manoeuvre(70.0, 0.5, 0.9, 1.0, args.seconds)).frames())
         )
-        for path in [sim, *real]:
-            row = measure(path, config, args.repeat)
-            row["log"] = "simulated" if path == sim else str(path)
-            rows.append(row)
-            rate = row["frames_per_cpu_s"]
-            print(
-                f"{Path(row['log']).name}: {row['frames']:,} frames, frames/s per core: "
-                f"python-can {rate['python_can']:,}, vlsd reader {rate['vlsd_reader']:,}, "
-                f"stream {rate['stream']:,}, bulk {rate['bulk']:,} "
-                f"(x{row['bulk_over_python_can']} python-can, x{row['bulk_over_stream']} stream; "
-                f"bulk stages: read {rate['bulk_read']:,}, prepare {rate['bulk_prepare']:,}, "
-                f"rest {rate['bulk_rest']:,}; without the model's {row['windows']} windows: "
-                f"stream {rate['stream_without_model']:,}, bulk {rate['bulk_without_model']:,})",
-                flush=True,
-            )
+        for source in [sim, *real]:
+            for fmt in args.formats:
+                path = written(source, Path(tmp) / f"{source.stem}{FORMATS[fmt]}")
+                row = measure(path, config, args.repeat)
+                row["log"] = "simulated" if source == sim else str(source)
+                row["format"] = fmt
+                rows.append(row)
+                rate = row["frames_per_cpu_s"]
+                print(
+                    f"{Path(row['log']).name} as {fmt}: {row['frames']:,} frames, frames/s per "
+                    f"core: python-can {rate['python_can']:,}, vlsd reader "
+                    f"{rate['vlsd_reader']:,}, stream {rate['stream']:,}, bulk {rate['bulk']:,} "
+                    f"(x{row['bulk_over_python_can']} python-can, x{row['bulk_over_stream']} "
+                    f"stream; bulk stages: read "
+                    f"{rate['bulk_read']:,}, prepare {rate['bulk_prepare']:,}, rest "
+                    f"{rate['bulk_rest']:,}; without the model's {row['windows']} windows: stream "
+                    f"{rate['stream_without_model']:,}, bulk {rate['bulk_without_model']:,})",
+                    flush=True,
+                )
+    print(table(rows))
     report = {
         "python": sys.version.split()[0],
         "can": can.__version__,
