@@ -78,11 +78,14 @@ class History:
 
         return record
 
-    def states(self, pos: np.ndarray, seg: np.ndarray) -> list[tuple[float, float, float, int]]:
-        """The signal's (value, t_valid, t_missing, sa) after its first `pos` offers, in segment
-        `seg`, for each of many (pos, seg)."""
+    def columns(
+        self, pos: np.ndarray, seg: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The signal's value, t_valid, t_missing and sa after its first `pos` offers, in
+        segment `seg`, for each of many (pos, seg)."""
         if not len(self.idx):
-            return [(0.0, NEG_INF, NEG_INF, NO_SOURCE)] * len(pos)
+            n = len(pos)
+            return np.zeros(n), np.full(n, NEG_INF), np.full(n, NEG_INF), np.full(n, NO_SOURCE)
         p = np.maximum(pos - 1, 0)
         none = pos == 0
         forgot = none | (self.forgets & (np.asarray(self.seg)[p] != seg))
@@ -90,7 +93,11 @@ class History:
         t_valid = np.where(forgot, NEG_INF, np.asarray(self.t_valid)[p])
         t_missing = np.where(forgot, NEG_INF, np.asarray(self.t_missing)[p])
         sa = np.where(forgot, NO_SOURCE, np.asarray(self.sa)[p])
-        columns = (value.tolist(), t_valid.tolist(), t_missing.tolist(), sa.tolist())
+        return value, t_valid, t_missing, sa
+
+    def states(self, pos: np.ndarray, seg: np.ndarray) -> list[tuple[float, float, float, int]]:
+        """`columns` as one (value, t_valid, t_missing, sa) per (pos, seg)."""
+        columns = [c.tolist() for c in self.columns(pos, seg)]
         return list(zip(*columns, strict=True))
 
 
@@ -263,6 +270,7 @@ class BulkPipeline:
         jumps_arr = np.array(jumps, dtype=np.int64)
         self._seg = np.searchsorted(jumps_arr, ev, side="right")
         self._ev = ev
+        self._ev_t = t[ev]
         # each signal's state before each frame with ticks due (what the gate sees)
         due = np.array(sorted(ticks), dtype=np.int64)
         due_seg = np.searchsorted(jumps_arr, due, side="right")
@@ -280,7 +288,7 @@ class BulkPipeline:
                 tp_seg = np.searchsorted(jumps_arr, tp_arr, side="right")
                 states = h.states(np.searchsorted(h.idx, tp_arr, side="left"), tp_seg)
                 self._engine = dict(zip(tp, states, strict=True))
-        self._after: dict[str, list[tuple[float, float, float, int]]] = {}
+        self._after: dict[str, list[float | None]] = {}
         # valid_from as it stood at each tick: empty until the signal's first valid value
         self._valid_from = sorted(
             ((h.first_valid, k) for k, h in enumerate(self.histories) if h.first_valid is not None),
@@ -471,15 +479,23 @@ class BulkPipeline:
         return out
 
     def latest(self, name: str, t_s: float) -> float | None:
-        """A signal's held value after the current event's frame, if fresh at t_s."""
-        sig = self.pipeline._signals.by_name[name]
-        after = self._after.get(name)
-        if after is None:
+        """A signal's held value after the current event's frame, if fresh at t_s (the
+        pipeline's `latest`, worked out for every event at the first call: the session asks at
+        each event's own time)."""
+        k = self._cursor
+        values = self._after.get(name)
+        if values is None:
+            sig = self.pipeline._signals.by_name[name]
             h = next((h for h in self.histories if h.signal is sig), History(sig))
             pos = np.searchsorted(h.idx, self._ev, side="right")
-            after = self._after[name] = h.states(pos, self._seg)
-        sig.value, sig.t_valid, sig.t_missing, sig.sa = after[self._cursor]
-        return self.pipeline.latest(name, t_s)
+            value, t_valid, t_missing, _ = h.columns(pos, self._seg)
+            limit = self.pipeline._signals.stale_s[name]
+            fresh = (self._ev_t - t_valid <= limit) & (t_valid >= t_missing)  # Signal.fresh
+            values = [v if f else None for v, f in zip(value.tolist(), fresh.tolist(), strict=True)]
+            self._after[name] = values
+        if k < 0 or t_s != self._ev_t[k]:
+            raise ValueError(f"Expected the time of the event fed, but got {t_s}.")
+        return values[k]
 
     def new_load(self) -> None:
         self.pipeline.new_load()
