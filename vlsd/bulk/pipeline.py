@@ -299,6 +299,9 @@ class BulkPipeline:
             h.signal.valid_from.clear()
         self._last = last
         self.tp_rows = set(rows[tp].tolist())  # the frames whose payload `feed` reads
+        # the frames only the session's loading-stop watch looks at: `feed` does nothing there
+        only_observed = set(observe) - boundaries - set(ticks) - self._tp
+        self.observed_rows = set(rows[sorted(only_observed)].tolist())
         event_rows = rows[ev].tolist()
         self._event_of = {row: k for k, row in enumerate(event_rows)}
         return event_rows

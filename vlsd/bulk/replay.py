@@ -183,13 +183,18 @@ class BulkSession(Session):
         kinds = frames.kind[rows].tolist()
         ids = frames.can_id[rows].tolist()
         tp = bulk.tp_rows
+        observed = bulk.observed_rows - hooked - cycles.rows
         for row, kind, can_id, t_s in zip(rows, kinds, ids, t[rows].tolist(), strict=True):
+            bulk.at(row)
+            if row in observed:  # what `feed` does at a frame that changes nothing else
+                self._messages += 1
+                self._observe(t_s)
+                continue
             if before is not None and row in hooked:
                 if row in cycles.rows or waiting.loading_stops != stops:
                     yield from self._done()
                     stops = waiting.loading_stops
                 before(row)
-            bulk.at(row)
             cycles.row = row
             data = frames.payload(row) if row in tp else b""
             yield from self.feed(cast(can.Message, _Msg(t_s, can_id, data, kind)))
