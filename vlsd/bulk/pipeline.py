@@ -22,7 +22,6 @@ What the pipeline does per frame splits into what arrays can do and what they ca
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -112,6 +111,11 @@ class _Offers:
     seg: np.ndarray
 
 
+def _senders(sa: np.ndarray) -> np.ndarray:
+    """The source addresses (0-255) among `sa`, ascending (np.unique, by counting)."""
+    return np.flatnonzero(np.bincount(sa, minlength=256))
+
+
 def _vectorised(h: History, o: _Offers) -> None:
     """The history where one sender alone gives valid values: the signal locks to it on its
     first valid value after each jump and never moves; "not available" counts from it, or from
@@ -119,7 +123,7 @@ def _vectorised(h: History, o: _Offers) -> None:
     n = len(o.idx)
     valid = ~np.isnan(o.v)
     pos = np.arange(n)
-    senders = np.unique(o.sa[valid])
+    senders = _senders(o.sa[valid])
     only = int(senders[0]) if len(senders) else NO_SOURCE
     seg_start = np.searchsorted(o.seg, o.seg, side="left")
     last_valid = np.maximum.accumulate(np.where(valid, pos, -1))
@@ -138,7 +142,7 @@ def _vectorised(h: History, o: _Offers) -> None:
     h.sa = np.where(in_seg, only, NO_SOURCE)
     s = h.signal
     s.valid_from.update(senders.tolist())
-    s.missing_from.update(np.unique(o.sa[~valid]).tolist())
+    s.missing_from.update(_senders(o.sa[~valid]).tolist())
     if valid.any():
         s.peak = max(s.peak, float(o.v[valid].max()))
         h.first_valid = int(o.idx[valid][0])
@@ -201,17 +205,17 @@ def _observations(t: np.ndarray, dt: float) -> list[int]:
         return []
     running = np.maximum.accumulate(t)
     behind = (np.flatnonzero(t[1:] < running[:-1]) + 1).tolist()  # earlier than one before
-    times = t.tolist()
-    cummax = running.tolist()  # bisect on a list: a step costs less than a numpy call
+    # from each frame: the first frame at or past its time + dt (ignoring the ones behind)
+    reach = np.searchsorted(running, t + dt, side="left")
     out = [0]
     i, b = 0, 0
     while True:
-        last = times[i]
-        j = bisect.bisect_left(cummax, last + dt)
+        last = float(t[i])
+        j = int(reach[i])
         while b < len(behind) and behind[b] <= i:
             b += 1
         while b < len(behind) and behind[b] < j:
-            if times[behind[b]] < last:
+            if t[behind[b]] < last:
                 j = behind[b]
                 break
             b += 1
@@ -385,7 +389,7 @@ class BulkPipeline:
         for name, o in offered.items():
             if name == "speed_mps":
                 self._speed_loop(o, seq_refused)
-            elif len(np.unique(o.sa[~np.isnan(o.v)])) <= 1:
+            elif len(_senders(o.sa[~np.isnan(o.v)])) <= 1:
                 h = History(signals.by_name[name])
                 _vectorised(h, o)
                 self.histories.append(h)
