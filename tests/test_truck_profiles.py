@@ -22,13 +22,14 @@ from vlsd.errors import ConfigError, DataError
 from vlsd.j1939.codec import Codec
 from vlsd.model.file import read_metadata
 from vlsd.models import shipped
-from vlsd.pipeline import Pipeline, PipelineConfig
+from vlsd.pipeline import Pipeline, PipelineConfig, Window
 from vlsd.publish import cvw_payload
 from vlsd.sim.cycle import SpeedTrace
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import write_log
 from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, RunSpec
+from vlsd.tripfit import TripFit
 from vlsd.truck import REFERENCE_TRUCK
 from vlsd.truck.profile import (
     ProfileError,
@@ -242,20 +243,28 @@ def vlsd(*argv: str) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_the_tractor_is_gated_in_its_top_gear_and_replayed_with_its_model(
+def gated_windows(log: Path, config: PipelineConfig) -> tuple[list[Window], Pipeline]:
+    from vlsd.logs import read_log
+
+    pipe = Pipeline(config)
+    windows = []
+    for msg in read_log(log):
+        if msg.is_extended_id and not msg.is_error_frame:
+            windows += pipe.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data))
+    return windows, pipe
+
+
+def test_the_tractor_is_gated_in_its_gated_gears_and_replayed_with_its_model(
     tmp_path: Path,
 ) -> None:
     log = tractor_drive(tmp_path)
-    from vlsd.logs import read_log
-
-    for top_gear, accepted in ((12, True), (6, False)):
-        pipe = Pipeline(PipelineConfig(top_gear=top_gear))
-        for msg in read_log(log):
-            if msg.is_extended_id and not msg.is_error_frame:
-                pipe.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data))
+    accepted = {}
+    for gears in ((12,), (11, 12), (6,)):
+        _, pipe = gated_windows(log, PipelineConfig(top_gear=gears[-1], gears=gears))
         stats = pipe.stats()
-        assert (stats.samples_accepted > 300) is accepted
+        accepted[gears] = stats.samples_accepted
         assert stats.rejections["clutch_open"] > 0  # AMT shifts: ETC1/ETC2, no clutch switch
+    assert accepted[(6,)] == 0 and 300 < accepted[(12,)] < accepted[(11, 12)]
 
     model = write_tiny_model(
         tmp_path / "tractor.npz",
@@ -272,9 +281,27 @@ def test_the_tractor_is_gated_in_its_top_gear_and_replayed_with_its_model(
     windows = [json.loads(line) for line in done.stdout.splitlines()[:-1]]
     masses = [w["window_mass_kg"] for w in windows if w.get("window_mass_kg") is not None]
     assert masses and all(abs(m - 30000.0) < 3000.0 for m in masses)
+    summary = json.loads(done.stdout.splitlines()[-1])  # its gate: 11th and 12th (in words)
+    assert "not in gears 11, 12 in " in summary["reason_text"]
     refused = vlsd("replay", str(log), "--model", str(model))  # --truck class2-rigid
     assert refused.returncode == 65 and "Traceback" not in refused.stderr
     assert refused.stderr.count("\n") == 1 and "class2-rigid" in refused.stderr
+
+
+def test_the_trip_fit_takes_each_seconds_gear_from_engine_over_wheel_speed(
+    tmp_path: Path,
+) -> None:
+    """Gated in 11th and 12th, the fit reads each second's gear from the ratio; the top gear's
+    ratio for every second takes 11th's wheel force 28 % low (1.28 : 1) and the fit far off."""
+    windows, _ = gated_windows(tractor_drive(tmp_path), PipelineConfig(top_gear=12, gears=(11, 12)))
+    fits = {gears: TripFit(TRACTOR.params, gears=gears) for gears in ((), (11, 12))}
+    for w in windows:
+        for fit in fits.values():
+            fit.add(w.t_end_s, w.x, w.aux, 0.1)
+    both, top = (fits[g].estimate() for g in ((11, 12), ()))
+    assert both is not None and top is not None
+    assert abs(both.mass_kg - 30000.0) < 0.05 * 30000.0
+    assert abs(top.mass_kg - 30000.0) > 0.08 * 30000.0
 
 
 @pytest.mark.parametrize(

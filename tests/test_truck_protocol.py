@@ -12,17 +12,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from vlsd.cli import main
+from vlsd.config import parse_config
 from vlsd.dataset import DatasetSpec, build, range_masses
 from vlsd.evaluate import TEST_MASSES
 from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import parse_id
 from vlsd.logs import read_log
 from vlsd.model.file import read_metadata
+from vlsd.models import shipped
 from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.sim.ecu import SensorConfig
-from vlsd.truck.profile import load_profile
+from vlsd.truck.profile import ProfileError, load_profile, profile_path
 
 TRACTOR = load_profile("class5-tractor")
 RIGID = load_profile("class2-rigid")
@@ -47,16 +50,70 @@ def test_the_protocol_ranges_and_test_masses_come_from_the_profile() -> None:
     assert masses[-1] <= TRACTOR.params.max_laden_mass_kg
 
 
-def test_the_tractor_grid_has_its_masses_and_is_gated_in_its_top_gear() -> None:
-    spec = DatasetSpec(
+def test_the_tractor_gates_its_top_two_gears_and_the_rigid_truck_its_top_gear() -> None:
+    assert TRACTOR.gated_gears == TRACTOR.gears == (11, 12)
+    assert RIGID.gated_gears == () and RIGID.gears == (6,)
+    # the class-2 gate is the paper's, recorded as before (the shipped N4's metadata)
+    shipped_gate = read_metadata(str(shipped()))["gate"]
+    assert PipelineConfig().gate_settings() == shipped_gate and "gears" not in shipped_gate
+    tractor = PipelineConfig(top_gear=12, gears=TRACTOR.gated_gears)
+    assert tractor.gate_settings()["gears"] == [11, 12]
+    assert PipelineConfig.for_model({**tractor.spec()}).gated_gears == (11, 12)
+    # the daemon takes them with the profile's top gear; a top gear of its own gates it alone
+    truck = {"profile": "class5-tractor"}
+    assert parse_config({"truck": truck}).pipeline_config().gated_gears == (11, 12)
+    alone = parse_config({"truck": {**truck, "top_gear": 11}}).pipeline_config()
+    assert alone.gated_gears == (11,)
+    assert parse_config({}).pipeline_config().gated_gears == (6,)
+
+
+@pytest.mark.parametrize(
+    ("value", "shown"),
+    [([12, 11], "[12, 11]"), ([10, 11], "[10, 11]"), ([11, 13], "[11, 13]"), ("12", "'12'")],
+)
+def test_gated_gears_must_rise_to_the_top_gear(tmp_path: Path, value: object, shown: str) -> None:
+    doc = yaml.safe_load(profile_path("class5-tractor").read_text())
+    doc["gearbox"]["gated_gears"] = value
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ProfileError) as err:
+        load_profile(str(path))
+    assert str(err.value) == (
+        f"truck profile {path}: gearbox.gated_gears: expected a rising list of gears 1..12 "
+        f"ending at top_gear 12, but got {shown}"
+    )
+
+
+def tractor_grid(gears: tuple[int, ...] = ()) -> DatasetSpec:
+    """Every 40th manoeuvre of the tractor's grid at its lightest and heaviest R4 masses."""
+    return DatasetSpec(
         range_t=24,
         masses=2,
         manoeuvre_stride=40,
         sensors=SensorConfig(gearbox=TRACTOR.gearbox),
         params=TRACTOR.params,
+        gears=gears,
     )
+
+
+def test_the_tractor_grid_has_its_masses_and_is_driven_in_its_gated_gears() -> None:
+    spec = tractor_grid(gears=TRACTOR.gated_gears)
     assert {m for m, *_ in spec.runs()} == {15_729.0, 39_729.0}
     assert range_masses(24, curb_kg=15_729)[1] == 15_729 + 3_000
+    gears = PipelineConfig(top_gear=12, gears=TRACTOR.gated_gears)
+    ds = build(spec, gears, workers=1, cache=False, progress=False)
+    assert set(ds.y.tolist()) == {15_729.0, 39_729.0} and len(ds.x) >= 10
+    # windows in both gears, told apart by engine over wheel speed (12th: 51, 11th: 66 rpm/(m/s))
+    ratio = ds.x[:, :, 2].mean(axis=1) / ds.x[:, :, 0].mean(axis=1)
+    in_11th = np.abs(ratio - TRACTOR.params.engine_rpm_at(1.0, 11)) < 3.0
+    in_12th = np.abs(ratio - TRACTOR.params.engine_rpm_at(1.0, 12)) < 3.0
+    assert in_11th.any() and in_12th.any() and (in_11th | in_12th).all()
+    # the top gear alone takes the 12th-gear runs only
+    top = build(spec, PipelineConfig(top_gear=12), workers=1, cache=False, progress=False)
+    assert len(top.x) == in_12th.sum() and top.rejections["not_top_gear"] > 0
+    # the paper's grid in the top gear alone, as before gated gears
+    spec = tractor_grid()
+    assert {spec.gear(k) for k in range(len(spec.runs()))} == {12}
     ds = build(spec, PipelineConfig(top_gear=12), workers=1, cache=False, progress=False)
     assert set(ds.y.tolist()) == {15_729.0, 39_729.0} and len(ds.x) >= 10
     # the class-2 truck's gate (6th gear) takes none of the tractor's driving
@@ -85,7 +142,7 @@ def test_a_tractor_model_records_its_profile_range_and_gate(tractor_model: Path)
     meta = read_metadata(str(tractor_model))
     assert meta["truck_profile"] == TRACTOR.metadata()
     assert meta["mass_range_kg"] == [15_729.0, 21_729.0]
-    assert meta["gate"]["top_gear"] == 12
+    assert meta["gate"]["top_gear"] == 12 and meta["gate"]["gears"] == [11, 12]
     assert meta["truck"]["curb_mass_kg"] == 15_729 and meta["truck"]["reference_torque_nm"] == 2134
 
 

@@ -78,6 +78,8 @@ class J1939Config:
 class TruckConfig:
     profile: str = "class2-rigid"  # a shipped truck profile or a profile file (vlsd.truck.profile)
     top_gear: int = 6
+    # the gears the gate accepts besides: the profile's gearbox.gated_gears (empty: top_gear alone)
+    gated_gears: tuple[int, ...] = ()
     accel_source: str = DEFAULT_ACCEL_SOURCE
     reference_torque_nm: float | None = None  # fallback until EC1 arrives
     curb_mass_kg: float = 6800.0
@@ -112,6 +114,7 @@ class DaemonConfig:
         return PipelineConfig(
             accel_source=t.accel_source,
             top_gear=t.top_gear,
+            gears=t.gated_gears,
             reference_torque_nm=t.reference_torque_nm,
             sources=dict(t.sources),
             gearbox=t.gearbox,
@@ -346,9 +349,12 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
 
     t = top.section("truck")
     d_t = _profile_defaults(str(t.string("profile", TruckConfig().profile)))
+    top_gear = t.integer("top_gear", d_t.top_gear, 1, 125)
     truck = TruckConfig(
         profile=d_t.profile,
-        top_gear=t.integer("top_gear", d_t.top_gear, 1, 125),
+        top_gear=top_gear,
+        # the profile's gated gears go with its top gear; a top_gear of one's own gates it alone
+        gated_gears=d_t.gated_gears if top_gear == d_t.top_gear else (),
         accel_source=str(t.string("accel_source", d_t.accel_source, ACCEL_SOURCES)),
         reference_torque_nm=t.number(
             "reference_torque_nm", d_t.reference_torque_nm, 1.0, 64255.0, optional=True
@@ -385,16 +391,22 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
 
 
 def _profile_defaults(spec: str) -> TruckConfig:
-    """The truck settings a truck profile implies (its top gear and curb mass); the keys of the
-    `truck` section, where given, override them."""
+    """The truck settings a truck profile implies (its top gear, gated gears and curb mass); the
+    keys of the `truck` section, where given, override them."""
     from vlsd.truck.profile import load_profile  # it reads YAML with this module's checks
 
     try:
-        params = load_profile(spec).params
+        profile = load_profile(spec)
     except ConfigError as exc:
         text = str(exc).removeprefix("truck profile: ")
         raise ConfigError(f"config: truck.profile: {text}") from None
-    return TruckConfig(profile=spec, top_gear=params.top_gear, curb_mass_kg=params.curb_mass_kg)
+    p = profile.params
+    return TruckConfig(
+        profile=spec,
+        top_gear=p.top_gear,
+        gated_gears=profile.gated_gears,
+        curb_mass_kg=p.curb_mass_kg,
+    )
 
 
 def _check_calibration(truck: TruckConfig) -> None:

@@ -66,6 +66,9 @@ class DatasetSpec:
     conditions: str = "flat"
     # The truck simulated (a profile's `params`; default the class-2 reference truck)
     params: TruckParams = REFERENCE_TRUCK
+    # The gears the manoeuvres are driven in (a profile's `gated_gears`): each run in one of
+    # them, drawn from the seed (training and validation runs alike); empty: the top gear
+    gears: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.conditions not in CONDITIONS:
@@ -99,6 +102,12 @@ class DatasetSpec:
         else:
             wind = f"gusts:{rng.uniform(-6.0, 6.0):.2f}:{rng.uniform(0.5, 2.0):.2f}"
         return road, wind
+
+    def gear(self, k: int) -> int:
+        """The gear run `k` is driven in."""
+        if not self.gears:
+            return self.params.top_gear
+        return random.Random(f"gear:{self.seed}:{k}").choice(self.gears)
 
     def runs(self) -> list[tuple[float, int, Manoeuvre, float, bool]]:
         """(mass_kg, seed, manoeuvre, lead_in_s, is_validation) for every run, in a fixed order."""
@@ -193,13 +202,15 @@ def road_and_wind_spec(
 
 
 def _one_run(
-    args: tuple[float, int, Manoeuvre, float, SensorConfig, PipelineConfig, str, str, TruckParams],
+    args: tuple[
+        float, int, Manoeuvre, float, SensorConfig, PipelineConfig, str, str, TruckParams, int
+    ],
 ) -> tuple[list[np.ndarray], dict[str, int]]:
-    mass, seed, manoeuvre, lead_in_s, sensors, config, road, wind, params = args
+    mass, seed, manoeuvre, lead_in_s, sensors, config, road, wind, params, gear = args
     from vlsd.sim.scenario import ManoeuvreRun
 
     spec = road_and_wind_spec(mass, seed, road, wind, sensors=sensors, params=params)
-    run: Run = ManoeuvreRun(spec, manoeuvre, lead_in_s=lead_in_s)
+    run: Run = ManoeuvreRun(spec, manoeuvre, lead_in_s=lead_in_s, gear=gear)
     windows, pipeline = windows_of(run.frames(), config)
     return [w.x for w in windows], dict(pipeline.stats().rejections)
 
@@ -228,10 +239,12 @@ def build(
     if cache and path.exists():
         return load(path, key)
     runs = spec.runs()
-    jobs = [
-        (mass, seed, m, lead, spec.sensors, config, *spec.run_conditions(k), spec.params)
-        for k, (mass, seed, m, lead, _v) in enumerate(runs)
-    ]
+    jobs = []
+    for k, (mass, seed, m, lead, _v) in enumerate(runs):
+        road, wind = spec.run_conditions(k)
+        jobs.append(
+            (mass, seed, m, lead, spec.sensors, config, road, wind, spec.params, spec.gear(k))
+        )
     xs: list[np.ndarray] = []
     ys: list[float] = []
     run_ids: list[int] = []

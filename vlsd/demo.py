@@ -76,6 +76,7 @@ class Demo:
             truck=TruckConfig(
                 profile=truck,
                 top_gear=p.top_gear,
+                gated_gears=tuple(gate.get("gears", ())),  # the model's (the profile's)
                 curb_mass_kg=p.curb_mass_kg,
                 accel_source=gate.get("accel_source", DEFAULT_ACCEL_SOURCE),
             ),

@@ -33,7 +33,7 @@ import numpy as np
 from vlsd.aggregate import PUBLISHED_FROM, AggregateConfig
 from vlsd.dataset import road_and_wind_spec
 from vlsd.model.runtime import LstmModel
-from vlsd.pipeline import Pipeline, PipelineConfig
+from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig
 from vlsd.progress import Progress
 from vlsd.rls import RlsMassEstimator, RlsMassGradeEstimator
 from vlsd.session import Session
@@ -41,7 +41,7 @@ from vlsd.sim.cycle import TEST_WINDOWS
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import CycleRun
-from vlsd.truck import REFERENCE_TRUCK
+from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
 if TYPE_CHECKING:
     from vlsd.truck.profile import TruckProfile
@@ -335,22 +335,29 @@ def evaluate(
         }
         ranges[name] = mass_range(model)
     if rls is not None:
-        for name in list(models):
+        for name, model in models.items():
             key = f"RLS@{name}"
             lo, hi = ranges[name]
-            r = RlsMassEstimator(rls.params, initial_mass_kg=(lo + hi) / 2)
-            estimates[key] = {(w.mass_kg, w.name): r.estimate_window(w.x) for w in present}  # type: ignore[arg-type]
-            ranges[key] = (lo, hi)
-            grade = RlsMassGradeEstimator(rls.params, initial_mass_kg=(lo + hi) / 2)
-            estimates[f"RLS+grade@{name}"] = _rls_estimates(grade, present)
-            ranges[f"RLS+grade@{name}"] = (lo, hi)
+            m0 = (lo + hi) / 2
+            # the method's model of the driveline in each window's gear (the gated gears')
+            gears = PipelineConfig.for_model(model.metadata).gated_gears
+            estimates[key], estimates[f"RLS+grade@{name}"] = {}, {}
+            for gear, ws in _by_gear(present, rls.params, gears).items():
+                r = RlsMassEstimator(rls.params, initial_mass_kg=m0, gear=gear)
+                estimates[key].update({(w.mass_kg, w.name): r.estimate_window(w.x) for w in ws})  # type: ignore[arg-type]
+                grade = RlsMassGradeEstimator(rls.params, initial_mass_kg=m0, gear=gear)
+                estimates[f"RLS+grade@{name}"].update(_rls_estimates(grade, ws))
+            ranges[key] = ranges[f"RLS+grade@{name}"] = (lo, hi)
             if accel_windows is not None:
-                measured = RlsMassGradeEstimator(
-                    rls.params, initial_mass_kg=(lo + hi) / 2, grade_from="accelerometer"
-                )
                 accel_present = [w for w in accel_windows if w.x is not None]
-                estimates[f"RLS+accel grade@{name}"] = _rls_estimates(measured, accel_present)
-                ranges[f"RLS+accel grade@{name}"] = (lo, hi)
+                measured_key = f"RLS+accel grade@{name}"
+                estimates[measured_key] = {}
+                for gear, ws in _by_gear(accel_present, rls.params, gears).items():
+                    measured = RlsMassGradeEstimator(
+                        rls.params, initial_mass_kg=m0, grade_from="accelerometer", gear=gear
+                    )
+                    estimates[measured_key].update(_rls_estimates(measured, ws))
+                ranges[measured_key] = (lo, hi)
     if accel_windows is not None:
         windows = _common(windows, accel_windows)
     table = score(estimates, windows, ranges)
@@ -360,6 +367,20 @@ def evaluate(
         if w.flags or w.reason
     }
     return {"table": table, "estimates": _per_mass(estimates), "gate": flags}
+
+
+def _by_gear(
+    windows: Sequence[TestWindow], params: TruckParams, gears: tuple[int, ...]
+) -> dict[int, list[TestWindow]]:
+    """The windows by the gear each was driven in, of `gears`: the one its mean engine speed
+    over wheel speed gives (one group, in order, where one gear is gated)."""
+    speed, rpm = FEATURES.index("speed_mps"), FEATURES.index("engine_speed_rpm")
+    out: dict[int, list[TestWindow]] = {}
+    for w in windows:
+        assert w.x is not None
+        gear = params.nearest_gear(float(w.x[:, speed].mean()), float(w.x[:, rpm].mean()), gears)
+        out.setdefault(gear, []).append(w)
+    return out
 
 
 def _rls_estimates(

@@ -184,7 +184,7 @@ class Session:
             aggregate = replace(aggregate, mass_bounds_kg=model_mass_bounds(model))
         self._aggregator = Aggregator(aggregate, held_mass_kg)
         # the trip fit reads every gated sample of the windows, used by the network or not
-        self._fit = TripFit(truck, aggregate.fit, calibration)
+        self._fit = TripFit(truck, aggregate.fit, calibration, config.gated_gears)
         self._messages = 0
         self._not_fed: Counter[str] = Counter()  # error frames, 11-bit or remote frames
         self._observe_dt = 1.0 / config.sample_rate_hz

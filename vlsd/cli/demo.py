@@ -34,10 +34,12 @@ def _do_demo(args: argparse.Namespace) -> int:
     demo = Demo(args.mass_kg, args.seed, args.rate, args.model, args.truck)
     mass = demo.mass_kg
     gate = demo.config.truck
+    below = [f"{g}th" for g in gate.gated_gears if g != gate.top_gear]
+    gears = f"top gear ({gate.top_gear}th)" + "".join(f" and {g}" for g in below)
     print(
         f"truck: {mass:.0f} kg (seed {demo.seed}) drives the tailored WLTC "
         f"({demo.run.duration_s():.0f} s) at {args.rate:g}x onto virtual bus {demo.channel!r}; "
-        f"the daemon estimates its mass from the driving in top gear ({gate.top_gear}th) at "
+        f"the daemon estimates its mass from the driving in {gears} at "
         "60-95 km/h, and says why while it has none.",
         flush=True,
     )

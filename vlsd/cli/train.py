@@ -270,7 +270,9 @@ def _do_train(args: argparse.Namespace) -> int:
     if not args.output.endswith(".npz"):
         raise UsageError(f"--output: expected a .npz model file, but got {args.output}")
     check_writable(args.output)
-    config = PipelineConfig(accel_source=args.accel_source, top_gear=params.top_gear)
+    config = PipelineConfig(
+        accel_source=args.accel_source, top_gear=params.top_gear, gears=truck.gated_gears
+    )
     spec = DatasetSpec(
         range_t=range_t,
         seed=args.seed,
@@ -278,6 +280,7 @@ def _do_train(args: argparse.Namespace) -> int:
         conditions=args.conditions,
         sensors=SensorConfig(gearbox=truck.gearbox),
         params=params,
+        gears=truck.gated_gears,
     )
     progress = None if not args.no_progress else False
     ds = build(spec, config, workers=args.workers, progress=progress, map_runs=run_map(args))

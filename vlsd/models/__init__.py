@@ -12,8 +12,8 @@ from vlsd.errors import DataError
 NAMES = ("N1", "N2", "N3", "N4")
 DEFAULT = "N4"  # the widest load range
 # truck profile -> its shipped models (the last: its default, for the daemon, replay, fleet
-# replay, calibrate and the demo when no model is given)
-PROFILE_MODELS = {"class2-rigid": NAMES, "class5-tractor": ("tractor/N4",)}
+# replay, calibrate and the demo when no model is given); the default profile's: NAMES, DEFAULT
+PROFILE_MODELS = {"class5-tractor": ("tractor/N1", "tractor/N2", "tractor/N3", "tractor/N4")}
 
 
 def shipped(name: str | None = None) -> Path:
@@ -24,6 +24,8 @@ def shipped(name: str | None = None) -> Path:
 def default_for(profile: str) -> Path:
     """The default shipped model of the truck profile named `profile`; DataError (one line) where
     vlsd ships none for it."""
+    if profile == "class2-rigid":  # the default profile (vlsd.truck.profile.DEFAULT_PROFILE)
+        return shipped()
     names = PROFILE_MODELS.get(profile)
     if not names:
         raise DataError(

@@ -52,6 +52,9 @@ class PipelineConfig:
     hop_s: float = 1.0  # a new window every hop while the gate stays open
     accel_source: str = DEFAULT_ACCEL_SOURCE
     top_gear: int = 6
+    # the gears the gate accepts (empty: the top gear only, the paper's rule; a truck profile's
+    # `gearbox.gated_gears`, e.g. a 12-speed AMT's 11th and 12th)
+    gears: tuple[int, ...] = ()
     min_speed_kmh: float = 60.0
     max_speed_kmh: float = 95.0
     reference_torque_nm: float | None = None  # fallback when no EC1 has arrived
@@ -87,6 +90,10 @@ class PipelineConfig:
             raise ValueError(
                 f"Expected gearbox one of {', '.join(GEARBOXES)}, but got {self.gearbox!r}."
             )
+        if not all(isinstance(g, int) and 1 <= g <= self.top_gear for g in self.gears):
+            raise ValueError(
+                f"Expected gated gears in 1..{self.top_gear} (the top gear), but got {self.gears}."
+            )
         if not all(math.isfinite(k) and k > 0 for k in self.gear_rpm_per_mps):
             raise ValueError(
                 f"Expected positive rpm per m/s for each gear, but got {self.gear_rpm_per_mps}."
@@ -103,6 +110,11 @@ class PipelineConfig:
             )
 
     @property
+    def gated_gears(self) -> tuple[int, ...]:
+        """The gears the gate accepts: `gears`, or the top gear alone."""
+        return tuple(sorted(set(self.gears))) or (self.top_gear,)
+
+    @property
     def window_len(self) -> int:
         return round(self.window_s * self.sample_rate_hz)
 
@@ -111,7 +123,7 @@ class PipelineConfig:
         return round(self.hop_s * self.sample_rate_hz)
 
     def gate_settings(self) -> dict[str, Any]:
-        return {
+        settings: dict[str, Any] = {
             "top_gear": self.top_gear,
             "min_speed_kmh": self.min_speed_kmh,
             "max_speed_kmh": self.max_speed_kmh,
@@ -119,6 +131,9 @@ class PipelineConfig:
             "clutch": "CCVS1 clutch released, else ETC1 driveline engaged and no shift",
             "brake": "CCVS1 brake switch released",
         }
+        if self.gated_gears != (self.top_gear,):  # recorded only where not the paper's rule
+            settings["gears"] = list(self.gated_gears)
+        return settings
 
     def spec(self) -> dict[str, Any]:
         """What a model file must agree with to be fed by this pipeline."""
@@ -142,6 +157,7 @@ class PipelineConfig:
             "window_s": int(metadata["window_len"]) / rate,
             "accel_source": gate.get("accel_source", DEFAULT_ACCEL_SOURCE),
             "top_gear": gate.get("top_gear", 6),
+            "gears": tuple(int(g) for g in gate.get("gears", ())),
             "min_speed_kmh": gate.get("min_speed_kmh", 60.0),
             "max_speed_kmh": gate.get("max_speed_kmh", 95.0),
         }

@@ -1,8 +1,9 @@
 """The gate: the conditions a 10 Hz sample must meet to enter a window, for each gearbox kind.
 
 Every sample needs fresh, valid values of the REQUIRED signals and a reference torque, the
-driveline closed, the top gear, the brake released and a speed within the window of the paper's
-data (60-95 km/h by default). "Driveline closed" depends on the gearbox (SAE J1939-71):
+driveline closed, the top gear (or one of the configured `gears`), the brake released and a
+speed within the window of the paper's data (60-95 km/h by default). "Driveline closed" depends
+on the gearbox (SAE J1939-71):
 
 - manual: the CCVS1 clutch switch (SPN 598) released;
 - amt (automated manual): ETC1 driveline engaged (SPN 560) and no shift in process (SPN 574);
@@ -11,7 +12,8 @@ data (60-95 km/h by default). "Driveline closed" depends on the gearbox (SAE J19
 - auto: from what the bus offers: the clutch switch while it is valid, else the lockup state
   once any ETC1 has carried it (a torque-converter gearbox), else driveline engaged.
 
-The gear comes from ETC2's current gear (SPN 523) for every kind.
+The gear comes from ETC2's current gear (SPN 523) for every kind, checked against the engine
+speed over wheel speed ratio where the gears' ratios are configured (`gear_rpm_per_mps`).
 
 `Gate.check` returns every failing condition of a sample, in the order of REASONS (the first
 is "the" reason, counted in `rejections`; all of them are counted in `conditions`).
@@ -59,6 +61,7 @@ class Gate:
     def __init__(self, config: PipelineConfig, signals: Signals) -> None:
         self.config = config
         self.signals = signals
+        self._gears = frozenset(config.gated_gears)
         self._min_mps = config.min_speed_kmh / 3.6
         self._max_mps = config.max_speed_kmh / 3.6
 
@@ -100,10 +103,7 @@ class Gate:
                 open_ = True
         if open_:
             failing.append("clutch_open")
-        if (
-            "current_gear" not in unknown
-            and round(values["current_gear"].value) != self.config.top_gear
-        ):
+        if "current_gear" not in unknown and round(values["current_gear"].value) not in self._gears:
             failing.append("not_top_gear")
         closed = not open_ and len(failing) == before_driveline
         known = not unknown & {"current_gear", "engine_speed_rpm", "speed_mps"}

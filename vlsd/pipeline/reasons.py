@@ -61,13 +61,23 @@ def _signal_sentence(
     return f"{words} ({group} from {_sas(report.valid_from)}) not received in time {share}"
 
 
+def _gears(config: PipelineConfig) -> str:
+    """The gated gears in words: "top gear (6)", or "gears 11, 12" where several are gated."""
+    gears = config.gated_gears
+    if gears == (config.top_gear,):
+        return f"top gear ({config.top_gear})"
+    return "gears " + ", ".join(map(str, gears))
+
+
 def _never(signals: Mapping[str, SignalReport], config: PipelineConfig) -> dict[str, str]:
     """What the whole log never did, whichever condition a sample failed first: the sentences
     for not_top_gear and speed_low when the highest gear or speed seen falls short."""
     out: dict[str, str] = {}
     gear = signals.get("current_gear")
-    if gear is not None and gear.peak is not None and round(gear.peak) < config.top_gear:
-        out["not_top_gear"] = f"never in top gear (highest gear seen: {round(gear.peak)})"
+    lowest = config.gated_gears[0]
+    if gear is not None and gear.peak is not None and round(gear.peak) < lowest:
+        gears = "top gear" if len(config.gated_gears) == 1 else _gears(config)
+        out["not_top_gear"] = f"never in {gears} (highest gear seen: {round(gear.peak)})"
     speed = signals.get("speed_mps")
     if speed is not None and speed.peak is not None and speed.peak * 3.6 < config.min_speed_kmh:
         out["speed_low"] = (
@@ -100,7 +110,7 @@ def explain_conditions(
         if reason.startswith(("stale:", "invalid:")):
             out.append(_signal_sentence(reason, share, signals, config))
         elif reason == "not_top_gear":
-            out.append(f"not in top gear ({config.top_gear}) {share}")
+            out.append(f"not in {_gears(config)} {share}")
         elif reason == "speed_low":
             out.append(f"below {config.min_speed_kmh:.0f} km/h {share}")
         elif reason == "speed_high":

@@ -174,23 +174,29 @@ def _standing(trace: SpeedTrace, t_from: float, t_to: float) -> bool:
 
 
 class ManoeuvreRun(Run):
-    """One of the paper's training manoeuvres, in top gear, after a short lead-in."""
+    """One of the paper's training manoeuvres, held in one gear (default the top gear), after a
+    short lead-in."""
 
     auto_shift = False
 
-    def __init__(self, spec: RunSpec, manoeuvre: Manoeuvre, lead_in_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        spec: RunSpec,
+        manoeuvre: Manoeuvre,
+        lead_in_s: float = 1.0,
+        gear: int | None = None,
+    ) -> None:
         super().__init__(spec)
         self.manoeuvre = manoeuvre
         self.lead_in_s = lead_in_s
+        self.gear = spec.params.top_gear if gear is None else gear
 
     def duration_s(self) -> float:
         return self.lead_in_s + self.manoeuvre.duration_s
 
     def reset(self) -> None:
         m = self.manoeuvre
-        self.truck.reset(
-            m.initial_speed_kmh / 3.6, gear=self.spec.params.top_gear, pedal=m.initial_pedal
-        )
+        self.truck.reset(m.initial_speed_kmh / 3.6, gear=self.gear, pedal=m.initial_pedal)
 
     def controls(self, t_s: float, state: TruckState) -> tuple[float, float]:
         return self.manoeuvre.pedal(max(0.0, t_s - self.lead_in_s)), 0.0

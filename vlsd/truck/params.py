@@ -164,6 +164,13 @@ class TruckParams:
         """Engine speed with the clutch closed in `gear` at `speed_mps`."""
         return speed_mps / self.wheel_radius_m * self.total_ratio(gear) * RADS_TO_RPM
 
+    def nearest_gear(self, speed_mps: float, rpm: float, gears: Sequence[int]) -> int:
+        """Of `gears`, the one whose ratio best gives `rpm` at `speed_mps` (the first of them
+        where the speed tells nothing)."""
+        if len(gears) == 1 or not speed_mps > 0.0:
+            return gears[0]
+        return min(gears, key=lambda g: abs(rpm - self.engine_rpm_at(speed_mps, g)))
+
     def full_load_torque(self, rpm: float) -> float:
         """Full-load net torque at `rpm` (Nm), linearly interpolated, held beyond the ends."""
         return interpolate(self.engine_rpm, self.full_load_torque_nm, rpm)

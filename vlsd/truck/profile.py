@@ -52,6 +52,15 @@ class TruckProfile:
     # The paper's protocol over this truck (`protocol_ranges`): the widest load range, in kg
     # above curb mass. Not part of the digest: it decides no simulated byte.
     protocol_load_kg: float = 4000.0
+    # The gears the estimator's gate accepts and its models are trained in (`gearbox.gated_gears`,
+    # default the top gear alone, the paper's rule). Not part of the digest either: a model
+    # records them in its gate.
+    gated_gears: tuple[int, ...] = ()
+
+    @property
+    def gears(self) -> tuple[int, ...]:
+        """The gated gears, lowest first: `gated_gears`, or the top gear alone."""
+        return self.gated_gears or (self.params.top_gear,)
 
     def protocol_ranges(self, count: int = 4) -> tuple[float, ...]:
         """The load ranges of the paper's protocol in tonnes, nested as the paper's
@@ -230,6 +239,7 @@ def _parse(data: object) -> TruckProfile:
         "top_gear": _int(g, "top_gear", 1, len(ratios)),
         "shift_time_s": _num(g, "shift_time_s", 0.0, 10.0),
     }
+    gated = _gated_gears(g, gears["top_gear"])
     g.done()
 
     a = top.section("axle")
@@ -306,8 +316,27 @@ def _parse(data: object) -> TruckProfile:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     return TruckProfile(
-        name, description, vehicle_class, combination, gearbox, params, protocol_load
+        name, description, vehicle_class, combination, gearbox, params, protocol_load, gated
     )
+
+
+def _gated_gears(sec: _Section, top_gear: int) -> tuple[int, ...]:
+    """`gated_gears`: a rising list of gears ending at the top gear (absent: the top gear)."""
+    full = sec._key("gated_gears")
+    if "gated_gears" not in sec.data:
+        return ()
+    value = sec.data["gated_gears"]
+    expected = f"a rising list of gears 1..{top_gear} ending at top_gear {top_gear}"
+    if (
+        not isinstance(value, list)
+        or not value
+        or not all(isinstance(g, int) and not isinstance(g, bool) for g in value)
+        or value != sorted(set(value))
+        or value[0] < 1
+        or value[-1] != top_gear
+    ):
+        raise ConfigError(f"{full}: expected {expected}, but got {value!r}")
+    return () if value == [top_gear] else tuple(value)
 
 
 # -- models and profiles ----------------------------------------------------------------------

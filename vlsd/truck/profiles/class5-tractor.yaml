@@ -35,6 +35,10 @@ gearbox:                     # [VGBX] 12-speed AMT (GearboxType 1, no torque con
   efficiencies: [0.96, 0.96, 0.96, 0.96, 0.96, 0.96, 0.96, 0.96, 0.96, 0.96, 0.96, 0.98]  # assumed
   inertia_kgm2: 0.0          # [VGBX] Inertia 0.0
   top_gear: 12
+  # The estimator gates 11th and 12th: measured in the simulator, the tractor pulls from about
+  # 55 km/h to its 69-74 km/h upshift in 11th on the tailored WLTC (docs/evaluation-tractor.md);
+  # its models are trained in both (the network sees the ratio as engine over wheel speed).
+  gated_gears: [11, 12]
   shift_time_s: 1.0          # [VGBX] TracInt 1.0 s (traction interruption while shifting)
 
 axle:
