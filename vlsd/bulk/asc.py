@@ -27,13 +27,15 @@ import can
 import numpy as np
 from can.io.asc import ASC_MESSAGE_REGEX, ASC_TRIGGER_REGEX
 
-from vlsd.bulk.text import HEX, any_set, decimal, hex_bytes, not_digits, read_layouts
+from vlsd.bulk.text import HEX, as_words, decimal, hex_bytes, not_digits, read_layouts
 
 CAN_BYTES = 8  # a classic CAN frame's payload at most
 DLC_LENGTH = np.array(can.util.CAN_FD_DLC)  # a DLC's payload length (python-can's dlc2len)
 START = re.compile(r"^\d+\.\d+\s+Start of measurement")  # a line python-can skips
-# (time, dot, channel, id, id digits, extended, direction, dlc, data bytes at, blanks)
-Layout = tuple[tuple[int, int], int, tuple[int, int], int, int, bool, int, int, list[int], Any]
+# (time, dot, channel, id, id digits, extended, direction, (d, dlc), data bytes at, blanks)
+Layout = tuple[
+    tuple[int, int], int, tuple[int, int], int, int, bool, int, tuple[int, int], list[int], Any
+]
 Arrays = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
@@ -57,16 +59,22 @@ def _layout(line: bytes) -> Layout | None:
         return None
     if len(data) > CAN_BYTES or any(b - a != 2 for a, b in data):
         return None
-    blanks = np.frombuffer(line, dtype=np.uint8) == ord(" ")
-    return (t0, t1), dot, (c0, c1), i0, digits, extended, d0, n0, [a for a, _ in data], blanks
+    # the blanks as 64-bit words: a mask of their bytes and the spaces they must hold (every
+    # other character is checked by its field)
+    blank = np.frombuffer(line, dtype=np.uint8) == ord(" ")
+    mask = as_words(np.where(blank, 0xFF, 0).astype(np.uint8)[None, :])[0]
+    spaces = as_words(np.where(blank, ord(" "), 0).astype(np.uint8)[None, :])[0]
+    at = [a for a, _ in data]
+    return (t0, t1), dot, (c0, c1), i0, digits, extended, d0, (k0, n0), at, (mask, spaces)
 
 
 def _by_layout(rows: np.ndarray, layout: Layout) -> tuple[np.ndarray, ...]:
     """Lines of one length read by one layout: (ok, time after the start, can_id, data,
     length, extended)."""
-    (t0, t1), dot, (c0, c1), i0, digits, extended, d0, n0, data_at, blanks = layout
+    (t0, t1), dot, (c0, c1), i0, digits, extended, d0, (k0, n0), data_at, (mask, spaces) = layout
     n = len(rows)
-    ok = ~any_set((rows == ord(" ")) ^ blanks[None, :])  # the blanks where the layout has them
+    off = (as_words(rows) & mask) ^ spaces  # the blanks where the layout has them
+    ok = (np.bitwise_or.reduce(off, axis=1) == 0) & (rows[:, k0] == ord("d"))
     numbers = np.concatenate([rows[:, t0:dot], rows[:, dot + 1 : t1]], axis=1) - np.uint8(48)
     ok &= (rows[:, dot] == ord(".")) & ~not_digits(numbers)
     ok &= ~not_digits(rows[:, c0:c1] - np.uint8(48))

@@ -25,7 +25,7 @@ for _c in b"abcdef":
 SPACE = np.zeros(256, dtype=bool)
 SPACE[list(b" \t\r\v\f")] = True
 # bytes str.split() may take for blanks besides the space (control characters, and any
-# non-ASCII byte: U+00A0 and others decode from them): a line with one goes to the line parser
+# non-ASCII byte: U+00A0 and others decode from them): a line with one is left to a line parser
 ODD = np.zeros(256, dtype=bool)
 ODD[:32] = True
 ODD[0x80:] = True
@@ -124,14 +124,26 @@ class Layouts:
         return self.raw[self.starts[k] : self.ends[k]].decode("utf-8", errors="replace")
 
 
+SAMPLES = 16  # lines of a group looked at for its commonest layout
+
+
+def _commonest(rows: np.ndarray) -> int:
+    """A row whose blanks stand where they do in most of a few rows spread over `rows`."""
+    picks = np.linspace(0, len(rows) - 1, min(len(rows), SAMPLES)).astype(np.int64)
+    blanks = [row.tobytes() for row in np.packbits(rows[picks] == ord(" "), axis=1)]
+    most = max(set(blanks), key=blanks.count)
+    return int(picks[blanks.index(most)])
+
+
 def read_layouts(
     buf: np.ndarray,
     layout_of: Callable[[bytes], Any | None],
     parse: Callable[[np.ndarray, Any], tuple[np.ndarray, ...]],
 ) -> Layouts:
-    """The lines of `buf` grouped by length; in each group the layout of its first line not
-    yet taken (`layout_of`: None for a line it does not read) is applied to all its lines by
-    arrays (`parse(rows, layout)`: (ok, field, ...), a row per line), up to MAX_LAYOUTS."""
+    """The lines of `buf` grouped by length; in each group the layout of a line not yet taken
+    (`layout_of`: None for a line it does not read; the line of the commonest blanks among a
+    few, else the first) is applied to all of them by arrays (`parse(rows, layout)`: (ok,
+    field, ...), a row per line), up to MAX_LAYOUTS layouts."""
     n_buf = len(buf)
     newline = np.flatnonzero(buf == 10)
     starts = np.concatenate(([0], newline + 1))
@@ -155,7 +167,11 @@ def read_layouts(
         else:
             rows = window[starts[group], :size]
         for _ in range(MAX_LAYOUTS):
-            layout = layout_of(raw[starts[group[0]] : ends[group[0]]])
+            layout = None
+            for k in dict.fromkeys((_commonest(rows), 0)):  # the commonest layout first
+                layout = layout_of(raw[starts[group[k]] : ends[group[k]]])
+                if layout is not None:
+                    break
             if layout is None:
                 break
             ok, *fields = parse(rows, layout)
