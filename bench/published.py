@@ -41,9 +41,14 @@ RULES: Mapping[str, AggregateConfig] = {
     "fused, 2 sigmas": replace(DEFAULT, agreement_sigmas=2.0),
     "fused, 2 sigmas, fit floor 3 %": replace(DEFAULT, agreement_sigmas=2.0, fit_floor_pct=3.0),
     "fit": replace(DEFAULT, published_from="fit"),
-    "fused, speed term": replace(DEFAULT, fit=replace(DEFAULT.fit, speed_term=True)),
-    "fit, speed term": replace(
-        DEFAULT, published_from="fit", fit=replace(DEFAULT.fit, speed_term=True)
+    "fused, intercept only": replace(DEFAULT, fit=replace(DEFAULT.fit, speed_term=False)),
+    "fit, intercept only": replace(
+        DEFAULT, published_from="fit", fit=replace(DEFAULT.fit, speed_term=False)
+    ),
+    # agreement once the fit's standard error is within 6 % (not 3 %), from 10 s: measured no
+    # earlier (61 s against 63 s on the flat) and it let the network's -5 % in a tail wind through
+    "fused, agreement from 6 % SE, 10 s": replace(
+        DEFAULT, agreement_max_se_pct=6.0, fit=replace(DEFAULT.fit, min_seconds=10)
     ),
     "network": replace(DEFAULT, published_from="network"),
     "network, no grade rule (the paper's)": AggregateConfig(

@@ -122,12 +122,14 @@ aggregation:
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds
   # of gated driving; the accelerometer's fit once it has min_accelerometer_share of the
   # seconds (else the wheel speed's, grade not measured). speed_term: the fit takes a term in
-  # the speed as well as the intercept, for a steady wind's share of the drag (rho CdA w v).
+  # the speed as well as the intercept, for a steady wind's share of the drag (rho CdA w v),
+  # from speed_term_seconds of gated driving on (before, a few pulls cannot tell it apart).
   fit:
     max_se_pct: 1.0
     min_seconds: 20
     min_accelerometer_share: 0.5
     speed_term: true
+    speed_term_seconds: 120
   # Distinct windows (ending min_separation_s apart) needed before a mass is published.
   min_windows: 3
   # Windows ending this many seconds apart count as distinct (10 s windows: 10 shares no sample).

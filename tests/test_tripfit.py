@@ -122,6 +122,22 @@ def test_the_speed_term_takes_a_steady_winds_share_of_the_drag() -> None:
     assert abs(masses[5.0, False] - 9400.0) > 0.03 * 9400.0
 
 
+def test_the_speed_term_waits_for_its_seconds() -> None:
+    # 100 s of driving: the intercept-only fit, whatever speed_term says; 120 s on, the term's
+    t, x, aux = _drive(9400.0, seconds=200, head_wind_mps=5.0, pulls=True)
+    on, off = TripFit(), TripFit(config=TripFitConfig(speed_term=False))
+    for fit in (on, off):
+        _feed(fit, t[:1000], x[:1000], aux[:1000])
+    a, b = on.estimate(), off.estimate()
+    assert a is not None and b is not None and a.seconds < 120
+    assert a.mass_kg == b.mass_kg
+    for fit in (on, off):
+        fit.add(float(t[-1]), x, aux, DT)
+    a, b = on.estimate(), off.estimate()
+    assert a is not None and b is not None and a.seconds >= 120
+    assert a.mass_kg != b.mass_kg
+
+
 def test_overlapping_windows_count_each_sample_once() -> None:
     t, x, aux = _drive(8000.0, seconds=120)
     whole, overlapped = TripFit(), TripFit()

@@ -258,6 +258,7 @@ class Aggregator:
 
     def _clear(self) -> None:
         self._history: deque[tuple[float, float]] = deque(maxlen=self.config.history)
+        self._combined: tuple[float | None, float | None, int] | None = None  # of _history
         self._used = 0
         self._last_mass_kg: float | None = None
         # the last value that met the publishing rule: (mass, spread, source)
@@ -286,6 +287,7 @@ class Aggregator:
             self.rejections[reason] += 1
             return False
         self._history.append((t_end_s, mass_kg))
+        self._combined = None
         self._used += 1
         self.windows_used_total += 1
         self._last_mass_kg = mass_kg
@@ -389,7 +391,10 @@ class Aggregator:
 
     # -- output
     def _combine(self) -> tuple[float | None, float | None, int]:
-        """Median, robust spread and the number of distinct windows in the history."""
+        """Median, robust spread and the number of distinct windows in the history (worked out
+        once per change of the history: the fit and `current()` ask again)."""
+        if self._combined is not None:
+            return self._combined
         if not self._history:
             return None, None, 0
         masses = np.fromiter((m for _, m in self._history), dtype=np.float64)
@@ -402,7 +407,8 @@ class Aggregator:
             if last is None or t_end_s - last >= separation or t_end_s < last:
                 distinct += 1
                 last = t_end_s
-        return median, spread, distinct
+        self._combined = median, spread, distinct
+        return self._combined
 
     def _converges(self, estimate: float | None, spread: float | None, distinct: int) -> bool:
         if estimate is None or spread is None or estimate <= 0:

@@ -464,6 +464,7 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
             "min_accelerometer_share", d_f.min_accelerometer_share, 0.0, 1.0
         ),
         speed_term=f.boolean("speed_term", d_f.speed_term),
+        speed_term_seconds=f.integer("speed_term_seconds", d_f.speed_term_seconds, 3, 100_000),
     )
     f.done()
     values: dict[str, Any] = {

@@ -58,14 +58,17 @@ class TripFitConfig:
     min_accelerometer_share: float = 0.5
     # a term in the speed as well: a steady wind w adds rho CdA w v to the drag (and a constant),
     # which the intercept alone cannot take; on tuning seeds (bench/published.py) it took the
-    # tail wind's worst error from 3.23 % to 1.57 %
+    # tail wind's worst error from 3.23 % to 1.57 %. Only from speed_term_seconds on: a few
+    # pulls at one speed cannot tell the term from the intercept (4 pulls of 10 s: 2.5 % low)
     speed_term: bool = True
+    speed_term_seconds: int = 120
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.max_se_pct) and self.max_se_pct > 0):
             raise ValueError(f"Expected max_se_pct > 0, but got {self.max_se_pct}.")
-        if self.min_seconds < 3:
-            raise ValueError(f"Expected min_seconds >= 3, but got {self.min_seconds}.")
+        for name in ("min_seconds", "speed_term_seconds"):
+            if getattr(self, name) < 3:
+                raise ValueError(f"Expected {name} >= 3, but got {getattr(self, name)}.")
         if not 0 <= self.min_accelerometer_share <= 1:
             raise ValueError(
                 "Expected min_accelerometer_share in [0, 1], but got "
@@ -149,8 +152,8 @@ class TripFit:
 
     def reset(self) -> None:
         """A new load: forget every observation."""
-        k = 3 if self.config.speed_term else 2
-        self._fits = {source: _Sums(k) for source in SOURCES}
+        self._fits = {source: _Sums(2) for source in SOURCES}
+        self._speed_fits = {source: _Sums(3) for source in SOURCES}  # with the speed term
         self._block: list[np.ndarray] = []
         self._block_aux: list[np.ndarray] = []
         self._block_t: float | None = None
@@ -192,18 +195,19 @@ class TripFit:
         y = float(np.mean(force)) - k.m_rot * wheel
         if not (math.isfinite(wheel) and math.isfinite(y)):
             return
-        extra = (float(np.mean(rows[:, _SPEED])),) if self.config.speed_term else ()
-        z = np.array((wheel, *extra, 1.0))
-        self._fits["wheel"].add(z, z, y)
-        if math.isfinite(sensed):
-            self._fits["accelerometer"].add(z, np.array((sensed, *extra, 1.0)), y)
+        for fits, extra in ((self._fits, ()), (self._speed_fits, (speed,))):
+            z = np.array((wheel, *extra, 1.0))
+            fits["wheel"].add(z, z, y)
+            if math.isfinite(sensed):
+                fits["accelerometer"].add(z, np.array((sensed, *extra, 1.0)), y)
 
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds; None while undetermined."""
         wheel_n = self._fits["wheel"].n
         cfg = self.config
+        with_speed = cfg.speed_term and wheel_n >= cfg.speed_term_seconds
         for source in SOURCES:
-            sums = self._fits[source]
+            sums = (self._speed_fits if with_speed else self._fits)[source]
             if source == "accelerometer" and sums.n < cfg.min_accelerometer_share * wheel_n:
                 continue
             solved = sums.solve()
