@@ -121,9 +121,9 @@ aggregation:
   network_floor_pct: 0.5
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds
   # of gated driving; the accelerometer's fit once it has min_accelerometer_share of the
-  # seconds (else the wheel speed's, grade not measured). speed_term: the fit takes a term in
-  # the speed as well as the intercept, for a steady wind's share of the drag (rho CdA w v),
-  # from speed_term_seconds of gated driving on (before, a few pulls cannot tell it apart).
+  # seconds (else the wheel speed's, grade not measured). speed_term: the accelerometer's fit
+  # takes a term in the speed as well as the intercept, for a steady wind's share of the drag
+  # (rho CdA w v), from speed_term_seconds of gated driving on (a few pulls cannot tell it apart).
   fit:
     max_se_pct: 1.0
     min_seconds: 20

@@ -16,7 +16,7 @@ do: the mass is the slope of y against s over the trip, whatever the road, and a
 wind, a wrong rolling resistance or the accelerometer's offset move only the intercept d. (A
 network sees 10 s at a time and cannot tell a steady wind from mass: both add force.) A steady
 wind w changes the drag by rho CdA (w v + w^2 / 2), so part of it goes with the speed: with
-`speed_term` the fit is y = m s + e v + d, the speed its own instrument.
+`speed_term` the accelerometer's fit is y = m s + e v + d, the speed its own instrument.
 
 The accelerometer's own noise would bias an ordinary least-squares slope toward zero (noise in
 the regressor), so the slope is an instrumental-variables estimate: the instrument is the wheel
@@ -59,7 +59,9 @@ class TripFitConfig:
     # a term in the speed as well: a steady wind w adds rho CdA w v to the drag (and a constant),
     # which the intercept alone cannot take; on tuning seeds (bench/published.py) it took the
     # tail wind's worst error from 3.23 % to 1.57 %. Only from speed_term_seconds on: a few
-    # pulls at one speed cannot tell the term from the intercept (4 pulls of 10 s: 2.5 % low)
+    # pulls at one speed cannot tell the term from the intercept (4 pulls of 10 s: 2.5 % low).
+    # The accelerometer's fit only: the wheel speed's (no VDC2) got worse with it (tuning seed
+    # 13 without VDC2: flat 1.98 -> 2.98 %, tail wind 1.82 -> 4.67 %)
     speed_term: bool = True
     speed_term_seconds: int = 120
 
@@ -153,7 +155,7 @@ class TripFit:
     def reset(self) -> None:
         """A new load: forget every observation."""
         self._fits = {source: _Sums(2) for source in SOURCES}
-        self._speed_fits = {source: _Sums(3) for source in SOURCES}  # with the speed term
+        self._speed_fit = _Sums(3)  # the accelerometer's, with the speed term
         self._block: list[np.ndarray] = []
         self._block_aux: list[np.ndarray] = []
         self._block_t: float | None = None
@@ -195,11 +197,12 @@ class TripFit:
         y = float(np.mean(force)) - k.m_rot * wheel
         if not (math.isfinite(wheel) and math.isfinite(y)):
             return
-        for fits, extra in ((self._fits, ()), (self._speed_fits, (speed,))):
-            z = np.array((wheel, *extra, 1.0))
-            fits["wheel"].add(z, z, y)
-            if math.isfinite(sensed):
-                fits["accelerometer"].add(z, np.array((sensed, *extra, 1.0)), y)
+        z = np.array((wheel, 1.0))
+        self._fits["wheel"].add(z, z, y)
+        if math.isfinite(sensed):
+            self._fits["accelerometer"].add(z, np.array((sensed, 1.0)), y)
+            z = np.array((wheel, speed, 1.0))
+            self._speed_fit.add(z, np.array((sensed, speed, 1.0)), y)
 
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds; None while undetermined."""
@@ -207,7 +210,9 @@ class TripFit:
         cfg = self.config
         with_speed = cfg.speed_term and wheel_n >= cfg.speed_term_seconds
         for source in SOURCES:
-            sums = (self._speed_fits if with_speed else self._fits)[source]
+            sums = self._fits[source]
+            if source == "accelerometer" and with_speed:
+                sums = self._speed_fit
             if source == "accelerometer" and sums.n < cfg.min_accelerometer_share * wheel_n:
                 continue
             solved = sums.solve()
