@@ -22,7 +22,7 @@ from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import parse_id
 from vlsd.logs import read_log
 from vlsd.model.file import read_metadata
-from vlsd.models import shipped
+from vlsd.models import available, default_for, shipped
 from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.sim.ecu import SensorConfig
 from vlsd.truck.profile import ProfileError, load_profile, profile_path
@@ -124,6 +124,21 @@ def test_the_tractor_grid_has_its_masses_and_is_driven_in_its_gated_gears() -> N
         DatasetSpec(range_t=24, masses=2, manoeuvre_stride=40), PipelineConfig(top_gear=12),
         workers=1, cache=False, progress=False,
     ).digest  # fmt: skip
+
+
+def test_the_shipped_tractor_models_are_the_nested_protocol() -> None:
+    """N1-N4 over R_i = curb + [0, 6 i] t, each for the tractor's profile and gated gears; the
+    last one the default where no model is given."""
+    shipped_models = available("class5-tractor")
+    assert list(shipped_models) == ["tractor/N1", "tractor/N2", "tractor/N3", "tractor/N4"]
+    curb = TRACTOR.params.curb_mass_kg
+    ranges = TRACTOR.protocol_ranges()
+    for (name, path), range_t in zip(shipped_models.items(), ranges, strict=True):
+        meta = read_metadata(str(path))
+        assert meta["mass_range_kg"] == [curb, curb + 1000.0 * range_t], name
+        assert meta["truck_profile"] == TRACTOR.metadata()
+        assert meta["gate"] == PipelineConfig(top_gear=12, gears=(11, 12)).gate_settings()
+    assert default_for("class5-tractor") == shipped_models["tractor/N4"]
 
 
 @pytest.fixture(scope="module")
