@@ -129,7 +129,7 @@ aggregation:
     min_seconds: 20
     min_accelerometer_share: 0.5
     speed_term: true
-    speed_term_seconds: 120
+    speed_term_seconds: 60
   # Distinct windows (ending min_separation_s apart) needed before a mass is published.
   min_windows: 3
   # Windows ending this many seconds apart count as distinct (10 s windows: 10 shares no sample).

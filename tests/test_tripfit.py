@@ -123,18 +123,20 @@ def test_the_speed_term_takes_a_steady_winds_share_of_the_drag() -> None:
 
 
 def test_the_speed_term_waits_for_its_seconds() -> None:
-    # 100 s of driving: the intercept-only fit, whatever speed_term says; 120 s on, the term's
+    # short of speed_term_seconds: the intercept-only fit, whatever speed_term says; then the term's
+    needed = TripFitConfig().speed_term_seconds
     t, x, aux = _drive(9400.0, seconds=200, head_wind_mps=5.0, pulls=True)
     on, off = TripFit(), TripFit(config=TripFitConfig(speed_term=False))
+    short = round((needed - 5) / DT)
     for fit in (on, off):
-        _feed(fit, t[:1000], x[:1000], aux[:1000])
+        _feed(fit, t[:short], x[:short], aux[:short])
     a, b = on.estimate(), off.estimate()
-    assert a is not None and b is not None and a.seconds < 120
+    assert a is not None and b is not None and a.seconds < needed
     assert a.mass_kg == b.mass_kg
     for fit in (on, off):
         fit.add(float(t[-1]), x, aux, DT)
     a, b = on.estimate(), off.estimate()
-    assert a is not None and b is not None and a.seconds >= 120
+    assert a is not None and b is not None and a.seconds >= needed
     assert a.mass_kg != b.mass_kg
 
 

@@ -63,7 +63,7 @@ class TripFitConfig:
     # The accelerometer's fit only: the wheel speed's (no VDC2) got worse with it (tuning seed
     # 13 without VDC2: flat 1.98 -> 2.98 %, tail wind 1.82 -> 4.67 %)
     speed_term: bool = True
-    speed_term_seconds: int = 120
+    speed_term_seconds: int = 60
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.max_se_pct) and self.max_se_pct > 0):
