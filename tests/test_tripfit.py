@@ -236,3 +236,30 @@ def test_config_is_checked() -> None:
         AggregateConfig(published_from="lstm")
     with pytest.raises(ValueError, match="max_se_pct"):
         TripFitConfig(max_se_pct=0.0)
+
+
+def test_a_calibrations_fit_gain_is_the_fits_own_correction(tmp_path) -> None:
+    from vlsd.calibration import Calibration, Trip, fit_gain, load_calibration, save_calibration
+
+    t, x, aux = _drive(9000.0, seconds=200)
+    raw, own = TripFit(), TripFit(calibration=Calibration(torque_gain=1.2, fit_gain=1.05))
+    for fit in (raw, own):
+        _feed(fit, t, x, aux)
+    a, b = raw.estimate(), own.estimate()
+    assert a is not None and b is not None
+    # the network's torque gain is not applied to the fit where it has a gain of its own
+    assert b.mass_kg == pytest.approx(1.05 * a.mass_kg, rel=1e-12)
+    assert b.se_kg == pytest.approx(1.05 * a.se_kg, rel=1e-12)
+
+    def trip(mass, fitted):
+        return Trip("t", mass, np.zeros((0, 1, 1)), np.zeros(0), 0, fitted)
+
+    # trips whose fit reads 4 % high: the gain takes it back; no fit anywhere: no gain
+    assert fit_gain([trip(7000.0, 7280.0), trip(9000.0, 9360.0)]) == pytest.approx(1 / 1.04)
+    assert fit_gain([trip(7000.0, None)]) is None
+    assert fit_gain([trip(7000.0, 14000.0)]) is None  # not plausible: not a calibration
+    path = tmp_path / "truck.cal.yaml"
+    save_calibration(path, Calibration(fit_gain=0.97))
+    assert load_calibration(path).fit_gain == pytest.approx(0.97)
+    save_calibration(path, Calibration())
+    assert load_calibration(path).fit_gain is None

@@ -92,6 +92,10 @@ class Calibration:
     model: Mapping[str, str] = field(default_factory=dict)  # {"name", "digest"}
     truck_profile: Mapping[str, str] = field(default_factory=dict)  # {"name", "digest"}
     fit: Mapping[str, Any] = field(default_factory=dict)  # figures of the fit, for the record
+    # the trip fit's own correction of its mass (fitted on the same trips: its error is the
+    # engine torque's gain, while the network's terms also take drag and rolling resistance,
+    # which the fit's intercept already has); None: the network's terms apply to it
+    fit_gain: float | None = None
 
     def values(self) -> dict[str, float]:
         return {name: float(getattr(self, name)) for name in PARAMETERS}
@@ -135,6 +139,7 @@ class Calibration:
             "model": dict(self.model),
             "truck_profile": dict(self.truck_profile),
             "fit": _plain(self.fit),
+            **({} if self.fit_gain is None else {"fit_gain": float(self.fit_gain)}),
         }
 
 
@@ -177,6 +182,7 @@ def load_calibration(path: str | Path) -> Calibration:
         identity: dict[str, Any] = {
             key: _identity(sec.section(key)) for key in ("model", "truck_profile")
         }
+        fit_gain = sec.number("fit_gain", None, *PLAUSIBLE["mass_gain"], optional=True)
         fit_data = sec.data.get("fit", {})
         sec.section("fit")  # free-form figures: not checked, only kept
         sec.done()
@@ -184,7 +190,7 @@ def load_calibration(path: str | Path) -> Calibration:
         text = str(exc).removeprefix("config: ")
         raise ConfigError(f"{where}: {text}") from None
     fit_figures = fit_data if isinstance(fit_data, dict) else {}
-    return Calibration(**values, **identity, fit=fit_figures)
+    return Calibration(**values, **identity, fit=fit_figures, fit_gain=fit_gain)
 
 
 def calibration_for(path: str | Path, model_path: str | Path, profile: Any) -> Calibration:
@@ -214,6 +220,7 @@ class Trip:
     windows: np.ndarray  # (N, T, F)
     t_end_s: np.ndarray  # (N,)
     distinct: int  # windows ending min_separation_s apart (vlsd.aggregate)
+    fit_mass_kg: float | None = None  # the trip fit's mass at the end (vlsd.tripfit), if any
 
 
 class _Recorder(Calibration):
@@ -248,7 +255,10 @@ def trip_of(name: str, mass_kg: float, session: Any, windows: Sequence[tuple[Any
         for x, (est, _) in zip(recorder.seen, windows, strict=True)
         if est.reason is None
     ]
-    return _trip(name, mass_kg, used, recorder.min_separation_s)
+    trip = _trip(name, mass_kg, used, recorder.min_separation_s)
+    if windows:
+        trip.fit_mass_kg = windows[-1][1].fit_mass_kg
+    return trip
 
 
 def _trip(
@@ -394,7 +404,19 @@ def fit(
         rms_after_pct=_rms([row["error_after_pct"] for row in rows]),
     )
     _check_fit(result)
+    result.calibration = replace(result.calibration, fit_gain=fit_gain(trips))
     return result
+
+
+def fit_gain(trips: Sequence[Trip]) -> float | None:
+    """The trip fit's mass gain: truth against the fit's final mass over the trips that have
+    one (least squares through the origin); None where none has, or it is not plausible."""
+    pairs = [(t.mass_kg, t.fit_mass_kg) for t in trips if t.fit_mass_kg]
+    if not pairs:
+        return None
+    gain = sum(m * f for m, f in pairs) / sum(f * f for _, f in pairs)
+    lo, hi = PLAUSIBLE["mass_gain"]
+    return gain if lo <= gain <= hi else None
 
 
 def _rms(values: Sequence[float]) -> float:

@@ -149,7 +149,8 @@ class TripFit:
         # over wheel speed gives
         self.gears = gears or (params.top_gear,)
         self._models = {g: DrivelineModel.of(params, g) for g in self.gears}
-        self.calibration = calibration  # vlsd.calibration.Calibration: its torque and mass terms
+        # vlsd.calibration.Calibration: its fit_gain, else the network's torque and mass terms
+        self.calibration = calibration
         self.reset()
 
     def reset(self) -> None:
@@ -188,8 +189,9 @@ class TripFit:
     def _observe(self, rows: np.ndarray, aux: np.ndarray) -> None:
         """One second's samples: the force per sample (the driveline model is not linear in
         torque), then the second's means."""
-        if self.calibration is not None:
-            rows = self.calibration.features(rows)
+        cal = self.calibration
+        if cal is not None and cal.fit_gain is None:  # the network's terms, for want of its own
+            rows = cal.features(rows)
         speed, rpm = float(np.mean(rows[:, _SPEED])), float(np.mean(rows[:, _RPM]))
         k = self._models[self.model.params.nearest_gear(speed, rpm, self.gears)]
         force = k.net_force_n(rows[:, _SPEED], rows[:, _RPM], rows[:, _TORQUE])
@@ -219,8 +221,11 @@ class TripFit:
             if solved is None:
                 continue
             m, d, se = solved
-            if self.calibration is not None:
-                m, se = float(self.calibration.mass(m)), se * self.calibration.mass_gain
+            cal = self.calibration
+            if cal is not None and cal.fit_gain is not None:
+                m, se = m * cal.fit_gain, se * cal.fit_gain
+            elif cal is not None:
+                m, se = float(cal.mass(m)), se * cal.mass_gain
             return FitEstimate(m, se, sums.n, source, d)
         return None
 

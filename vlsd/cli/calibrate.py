@@ -125,11 +125,17 @@ def _do_calibrate(args: argparse.Namespace) -> int:
         model={"name": Path(model_path).name, "digest": file_digest(model_path)},
         truck_profile=profile.metadata(),
         fit=figures,
+        fit_gain=result.calibration.fit_gain,
     )
     save_calibration(args.output, calibration)
     print(f"fit: {kind} on {len(trips)} logs")
     for name, value, se in zip(result.names, result.values, result.standard_errors, strict=True):
         print(f"  {name} = {value:.4f} +- {se:.4f} (standard error)")
+    with_fit = sum(1 for t in trips if t.fit_mass_kg)
+    if calibration.fit_gain is not None:
+        print(f"  trip fit: mass gain {calibration.fit_gain:.4f} from {with_fit} logs")
+    else:
+        print(f"  trip fit: no gain of its own ({with_fit} logs with a fit); the terms above apply")
     print(f"  {'log':<40} {'mass kg':>8} {'before %':>9} {'after %':>8}")
     for row in result.trips:
         print(
