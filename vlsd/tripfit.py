@@ -86,7 +86,8 @@ class FitEstimate:
     se_kg: float
     seconds: int
     source: str  # one of SOURCES
-    intercept_n: float  # d: rolling resistance, wind and offset together (N)
+    # d: rolling resistance, wind and offset together (N; with the speed term, its value at 0 m/s)
+    intercept_n: float
 
     @property
     def se_pct(self) -> float:
