@@ -112,6 +112,18 @@ class Calibration:
     def mass(self, mass_kg: np.ndarray | float) -> Any:
         return self.mass_gain * mass_kg + self.mass_offset_kg
 
+    def fit_features(self, rows: np.ndarray) -> np.ndarray:
+        """The trip fit's samples as it should see them: as recorded where the fit has a gain of
+        its own, else with the network's input terms (what a self-calibration has)."""
+        return rows if self.fit_gain is not None else self.features(rows)
+
+    def fit_mass(self, mass_kg: float, se_kg: float) -> tuple[float, float]:
+        """The trip fit's mass and standard error, corrected: by its own gain, else by the
+        network's output terms."""
+        if self.fit_gain is not None:
+            return mass_kg * self.fit_gain, se_kg * self.fit_gain
+        return float(self.mass(mass_kg)), se_kg * self.mass_gain
+
     def estimate(self, model: Any, x: np.ndarray) -> float:
         """One window's corrected estimate (ValueError on non-finite features, as the model)."""
         return float(self.mass(model.predict_one(self.features(x))))

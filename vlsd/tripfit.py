@@ -150,8 +150,7 @@ class TripFit:
         # over wheel speed gives
         self.gears = gears or (params.top_gear,)
         self._models = {g: DrivelineModel.of(params, g) for g in self.gears}
-        # vlsd.calibration.Calibration: its fit_gain, else the network's torque and mass terms
-        self.calibration = calibration
+        self.calibration = calibration  # vlsd.calibration.Calibration (fit_features, fit_mass)
         self.reset()
 
     def reset(self) -> None:
@@ -160,7 +159,6 @@ class TripFit:
         self._speed_fit = _Sums(3)  # the accelerometer's, with the speed term
         self._block: list[np.ndarray] = []
         self._block_aux: list[np.ndarray] = []
-        self._block_t: float | None = None
         self._last_t: float | None = None
 
     def add(self, t_s: float, x: np.ndarray, aux: np.ndarray, dt: float) -> None:
@@ -190,9 +188,8 @@ class TripFit:
     def _observe(self, rows: np.ndarray, aux: np.ndarray) -> None:
         """One second's samples: the force per sample (the driveline model is not linear in
         torque), then the second's means."""
-        cal = self.calibration
-        if cal is not None and cal.fit_gain is None:  # the network's terms, for want of its own
-            rows = cal.features(rows)
+        if self.calibration is not None:
+            rows = self.calibration.fit_features(rows)
         speed, rpm = float(np.mean(rows[:, _SPEED])), float(np.mean(rows[:, _RPM]))
         k = self._models[self.model.params.nearest_gear(speed, rpm, self.gears)]
         force = k.net_force_n(rows[:, _SPEED], rows[:, _RPM], rows[:, _TORQUE])
@@ -222,11 +219,8 @@ class TripFit:
             if solved is None:
                 continue
             m, d, se = solved
-            cal = self.calibration
-            if cal is not None and cal.fit_gain is not None:
-                m, se = m * cal.fit_gain, se * cal.fit_gain
-            elif cal is not None:
-                m, se = float(cal.mass(m)), se * cal.mass_gain
+            if self.calibration is not None:
+                m, se = self.calibration.fit_mass(m, se)
             return FitEstimate(m, se, sums.n, source, d)
         return None
 
