@@ -35,6 +35,7 @@ own seed).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,6 +49,9 @@ _SPEED = FEATURES.index("speed_mps")
 _RPM = FEATURES.index("engine_speed_rpm")
 _TORQUE = FEATURES.index("engine_torque_nm")
 SOURCES = ("accelerometer", "wheel")  # what the fit's regressor is, in order of preference
+# a fit's matrix is inverted by numpy's LU rather than its adjugate where the determinant's
+# terms cancel to within this share of their size (the adjugate loses the digits they share)
+CANCELLATION = 1e-6
 
 
 @dataclass(frozen=True)
@@ -96,41 +100,89 @@ class FitEstimate:
 
 class _Sums:
     """Running sums of one instrumental-variables fit y = beta . a with instruments z, both of
-    length k with the constant 1 last (the intercept); beta[0] is the mass."""
+    length k (2 or 3) with the constant 1 last (the intercept); beta[0] is the mass. Plain
+    floats: numpy's per-call cost is far more than the arithmetic of matrices this small."""
 
-    __slots__ = ("n", "za", "zz", "aa", "zy", "ay", "yy")
+    __slots__ = ("n", "k", "za", "zz", "aa", "zy", "ay", "yy", "_solved", "_solved_n")
 
     def __init__(self, k: int = 2) -> None:
+        if k not in (2, 3):
+            raise ValueError(f"Expected a fit of 2 or 3 terms, but got {k}.")
         self.n = 0
-        self.za, self.zz, self.aa = np.zeros((k, k)), np.zeros((k, k)), np.zeros((k, k))
-        self.zy, self.ay = np.zeros(k), np.zeros(k)
+        self.k = k
+        # the k x k sums row by row (za[i * k + j]: the sum of z_i a_j), the k-vectors
+        self.za, self.zz, self.aa = [0.0] * (k * k), [0.0] * (k * k), [0.0] * (k * k)
+        self.zy, self.ay = [0.0] * k, [0.0] * k
         self.yy = 0.0
+        self._solved: tuple[float, float, float] | None = None
+        self._solved_n = -1  # the n `_solved` is for
 
-    def add(self, z: np.ndarray, a: np.ndarray, y: float) -> None:
+    def add(self, z: Sequence[float], a: Sequence[float], y: float) -> None:
+        z, a, y = [float(v) for v in z], [float(v) for v in a], float(y)
         self.n += 1
-        self.za += np.outer(z, a)
-        self.zz += np.outer(z, z)
-        self.aa += np.outer(a, a)
-        self.zy += z * y
-        self.ay += a * y
+        za, zz, aa, zy, ay = self.za, self.zz, self.aa, self.zy, self.ay
+        k = self.k
+        for i in range(k):
+            zi, ai = z[i], a[i]
+            row = i * k
+            for j in range(k):
+                za[row + j] += zi * a[j]
+                zz[row + j] += zi * z[j]
+                aa[row + j] += ai * a[j]
+            zy[i] += zi * y
+            ay[i] += ai * y
         self.yy += y * y
 
     def solve(self) -> tuple[float, float, float] | None:
-        """(slope, intercept, slope's standard error), None while not determined."""
-        k = len(self.zy)
+        """(slope, intercept, slope's standard error), None while not determined (worked out
+        once per change of the sums)."""
+        if self._solved_n != self.n:
+            self._solved, self._solved_n = self._solve(), self.n
+        return self._solved
+
+    def _solve(self) -> tuple[float, float, float] | None:
+        k = self.k
         if self.n <= k:
             return None
-        try:
-            inv = np.linalg.inv(self.za)  # the normal equations with instruments: Z'A beta = Z'y
-        except np.linalg.LinAlgError:
+        inv = _inverse(self.za, k)  # the normal equations with instruments: Z'A beta = Z'y
+        if inv is None:
             return None
-        if not np.all(np.isfinite(inv)):
-            return None
-        beta = inv @ self.zy
-        rss = self.yy - 2.0 * float(beta @ self.ay) + float(beta @ self.aa @ beta)
+        zy, ay, aa, zz = self.zy, self.ay, self.aa, self.zz
+        rows = range(k)
+        beta = [sum(inv[i * k + j] * zy[j] for j in rows) for i in rows]
+        quad_aa = sum(beta[i] * sum(aa[i * k + j] * beta[j] for j in rows) for i in rows)
+        rss = self.yy - 2.0 * sum(b * v for b, v in zip(beta, ay, strict=True)) + quad_aa
         s2 = max(rss, 0.0) / (self.n - k)
-        var = s2 * float((inv @ self.zz @ inv.T)[0, 0])  # Var(beta) = s2 (Z'A)^-1 Z'Z (A'Z)^-1
-        return float(beta[0]), float(beta[-1]), math.sqrt(max(var, 0.0))
+        # Var(beta) = s2 (Z'A)^-1 Z'Z (A'Z)^-1; the slope's, from the inverse's first row
+        r0 = inv[:k]
+        var = s2 * sum(r0[i] * sum(zz[i * k + j] * r0[j] for j in rows) for i in rows)
+        return beta[0], beta[-1], math.sqrt(max(var, 0.0))
+
+
+def _inverse(m: list[float], k: int) -> list[float] | None:
+    """The inverse of the k x k matrix `m` (row by row; k 2 or 3) by its adjugate; a singular
+    or nearly singular one (its determinant's terms cancel to within CANCELLATION) by numpy's
+    LU, whose verdict on it stands (None: singular)."""
+    if k == 2:
+        a, b, c, d = m
+        terms: tuple[float, ...] = (a * d, -b * c)
+        adj = [d, -b, -c, a]
+    else:
+        a, b, c, d, e, f, g, h, i = m
+        c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g
+        terms = (a * c0, b * c1, c * c2)
+        adj = [c0, c * h - b * i, b * f - c * e, c1, a * i - c * g, c * d - a * f, c2]
+        adj += [b * g - a * h, a * e - b * d]
+    det = sum(terms)
+    if math.isfinite(det) and abs(det) > CANCELLATION * sum(map(abs, terms)):
+        return [v / det for v in adj]
+    try:
+        inv = np.linalg.inv(np.reshape(m, (k, k)))
+    except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(inv)):
+        return None
+    return inv.ravel().tolist()
 
 
 class TripFit:
@@ -166,43 +218,59 @@ class TripFit:
         vlsd.pipeline.windows.AUX order), `dt` apart. Rows at or before the last one added are
         skipped, so overlapping windows can be fed whole."""
         n = x.shape[0]
-        times = t_s - dt * np.arange(n - 1, -1, -1)
+        t_s = float(t_s)
+        # row i is at t_s - dt * (n - 1 - i): the new ones are those after the last one added
+        start = 0
         if self._last_t is not None:
-            new = times > self._last_t + 0.5 * dt
-            if not new.any():
+            after = self._last_t + 0.5 * dt
+            start = n
+            while start > 0 and t_s - dt * (n - start) > after:
+                start -= 1
+            if start == n:
                 return
-            if times[new][0] > self._last_t + 1.5 * dt:  # a gap: the block so far is not whole
+            if t_s - dt * (n - 1 - start) > self._last_t + 1.5 * dt:  # a gap: not whole
                 self._block, self._block_aux = [], []
-            x, aux, times = x[new], aux[new], times[new]
         else:
             self._block, self._block_aux = [], []
-        self._last_t = float(times[-1])
+        self._last_t = t_s
         per_block = max(1, round(1.0 / dt))
-        for row, acc in zip(x, aux, strict=True):
-            self._block.append(row)
-            self._block_aux.append(acc)
-            if len(self._block) == per_block:
-                self._observe(np.asarray(self._block), np.asarray(self._block_aux))
-                self._block, self._block_aux = [], []
+        block, block_aux = self._block, self._block_aux  # the second so far, in pieces
+        have = sum(len(piece) for piece in block)
+        while start < n:
+            end = min(n, start + per_block - have)
+            block.append(x[start:end])
+            block_aux.append(aux[start:end])
+            have += end - start
+            start = end
+            if have == per_block:
+                whole = len(block) == 1
+                self._observe(
+                    block[0] if whole else np.concatenate(block),
+                    block_aux[0] if whole else np.concatenate(block_aux),
+                )
+                block, block_aux, have = [], [], 0
+        self._block, self._block_aux = block, block_aux
 
     def _observe(self, rows: np.ndarray, aux: np.ndarray) -> None:
         """One second's samples: the force per sample (the driveline model is not linear in
-        torque), then the second's means."""
+        torque), then the second's means (plain floats: a second is a handful of samples)."""
         if self.calibration is not None:
             rows = self.calibration.fit_features(rows)
-        speed, rpm = float(np.mean(rows[:, _SPEED])), float(np.mean(rows[:, _RPM]))
+        n = len(rows)
+        speed_col, rpm_col = rows[:, _SPEED], rows[:, _RPM]
+        speed, rpm = sum(speed_col.tolist()) / n, sum(rpm_col.tolist()) / n
         k = self._models[self.model.params.nearest_gear(speed, rpm, self.gears)]
-        force = k.net_force_n(rows[:, _SPEED], rows[:, _RPM], rows[:, _TORQUE])
-        wheel, sensed = (float(v) for v in aux.mean(axis=0))
-        y = float(np.mean(force)) - k.m_rot * wheel
+        force = sum(k.net_force_n(speed_col, rpm_col, rows[:, _TORQUE]).tolist()) / n
+        wheel_col, sensed_col = aux.T.tolist()
+        wheel, sensed = sum(wheel_col) / n, sum(sensed_col) / n
+        y = force - k.m_rot * wheel
         if not (math.isfinite(wheel) and math.isfinite(y)):
             return
-        z = np.array((wheel, 1.0))
+        z = (wheel, 1.0)
         self._fits["wheel"].add(z, z, y)
         if math.isfinite(sensed):
-            self._fits["accelerometer"].add(z, np.array((sensed, 1.0)), y)
-            z = np.array((wheel, speed, 1.0))
-            self._speed_fit.add(z, np.array((sensed, speed, 1.0)), y)
+            self._fits["accelerometer"].add(z, (sensed, 1.0), y)
+            self._speed_fit.add((wheel, speed, 1.0), (sensed, speed, 1.0), y)
 
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds; None while undetermined."""
