@@ -16,9 +16,11 @@ The masses differ from one window's call by rounding alone (about 1e-12 kg).
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 from typing import Any, cast
@@ -246,17 +248,33 @@ def difference(got: Any, want: Any, where: str = "") -> str | None:
     return f"{where}: {got!r} against {want!r}"
 
 
+@contextmanager
+def collector_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector paused meanwhile (as it was after): a log's run makes
+    objects by the hundred thousand and keeps most of them to its end, so the collector's passes
+    found little and took up to a tenth of the run (bench/bulk.py); what they would have found
+    is collected at its next pass."""
+    collecting = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if collecting:
+            gc.enable()
+
+
 def replay_bulk(path: str | Path, session: BulkSession) -> Replay:
     """The whole log through the bulk path, then the report (as `run_replay`)."""
     read: Counter[str] = Counter()
-    frames, fmt = read_frames(path, read)
-    report = Replay(str(path), fmt, session.config)
-    report.t_first_s = float(frames.t[0]) if len(frames) else None
-    report.windows.extend(session.feed_frames(frames))
+    with collector_paused():
+        frames, fmt = read_frames(path, read)
+        report = Replay(str(path), fmt, session.config)
+        report.t_first_s = float(frames.t[0]) if len(frames) else None
+        report.windows.extend(session.feed_frames(frames))
     report.summary = summarise(
         report.file, fmt, session.stats(), read, session.config, report.t_first_s
     )
     return report
 
 
-__all__ = ["MODEL_BATCH", "BulkSession", "difference", "masses", "replay_bulk"]
+__all__ = ["MODEL_BATCH", "BulkSession", "collector_paused", "difference", "masses", "replay_bulk"]

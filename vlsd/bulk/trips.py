@@ -21,7 +21,7 @@ import numpy as np
 
 from vlsd.bulk.frames import KIND_J1939, Frames, decode, read_frames
 from vlsd.bulk.pipeline import time_breaks
-from vlsd.bulk.replay import BulkSession
+from vlsd.bulk.replay import BulkSession, collector_paused
 from vlsd.fleet.trips import (
     _CLAIM_KEY,
     _TP_KEYS,
@@ -125,8 +125,9 @@ def bulk_log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
                 seen[0] = stops
                 trips.close(row, "loading stop")
 
-        for estimate, published in session.feed_frames(frames, before, [*cycles, *checks]):
-            watch.add_window(estimate.t_end_s, estimate.reason is None, published)
+        with collector_paused():
+            for estimate, published in session.feed_frames(frames, before, [*cycles, *checks]):
+                watch.add_window(estimate.t_end_s, estimate.reason is None, published)
         trips.close(len(frames), "end of log")
         _names(watch, frames)
         return watch_rows(path, watch, session.stats(), job)
