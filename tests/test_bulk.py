@@ -37,6 +37,7 @@ from vlsd.j1939.codec import Codec
 from vlsd.logs import read_log
 from vlsd.model.file import read_metadata
 from vlsd.pipeline import Pipeline, PipelineConfig
+from vlsd.pipeline.config import gear_rpm_per_mps
 from vlsd.pipeline.windows import Window
 from vlsd.replay import run_replay
 from vlsd.session import Session
@@ -44,8 +45,15 @@ from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import write_log
 from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+from vlsd.truck import REFERENCE_TRUCK
 
 REAL = sorted(REAL_LOGS_DIR.glob("*.log")) + sorted(REAL_LOGS_DIR.glob("*.MF4"))
+
+
+# the simulated truck's engine rpm per m/s in each gear
+RATIOS = gear_rpm_per_mps(
+    REFERENCE_TRUCK.gear_ratios, REFERENCE_TRUCK.final_drive, REFERENCE_TRUCK.wheel_radius_m
+)
 
 
 def model_config(**overrides: object) -> PipelineConfig:
@@ -254,8 +262,10 @@ def test_decode_equals_the_codec_on_random_payloads() -> None:
         {"accel_source": "vdc2", "gearbox": "auto"},
         {"accel_source": "accs", "sources": {"CCVS1": 0x00, "pedal_pct": 0x00}},
         {"flag_only": ("braking",), "gap_s": 0.5},
+        {"gear_rpm_per_mps": RATIOS},  # the gate's gear check on the engine speed
+        {"gear_rpm_per_mps": tuple(1.3 * k for k in RATIOS)},  # ...which fails every sample
     ],
-    ids=["default", "vdc2-auto", "accs-sources", "flag-gap"],
+    ids=["default", "vdc2-auto", "accs-sources", "flag-gap", "ratios", "ratios-off"],
 )
 def test_windows_and_counts_equal_the_streaming_pipeline(
     logs: dict[str, Path], name: str, overrides: dict[str, object]

@@ -32,9 +32,10 @@ import numpy as np
 from vlsd.bulk.frames import KIND_J1939, Frames, decode
 from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import PGN_TP_CM, PGN_TP_DT
-from vlsd.pipeline.config import PipelineConfig
+from vlsd.pipeline.config import GEAR_RATIO_TOLERANCE, PipelineConfig
 from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, MAX_TIMESTAMP_S, Pipeline, PipelineStats
-from vlsd.pipeline.signals import NO_SOURCE, Signal
+from vlsd.pipeline.gate import DRIVELINE, MIN_RATIO_SPEED_MPS, REQUIRED
+from vlsd.pipeline.signals import MAX_ACCEL_MISMATCH_MPS2, NO_SOURCE, SENSED_ACCEL, Signal
 from vlsd.pipeline.windows import Window
 
 CHUNK = 1 << 16  # frames looked at per step while searching for backward jumps
@@ -264,6 +265,8 @@ class BulkPipeline:
         observe = _observations(t, 1.0 / self.config.sample_rate_hz)
         boundaries = set(jumps) | set(gaps)
         self._boundaries = boundaries
+        order = np.argsort(tick_at, kind="stable")  # each frame's ticks together, in order
+        tick_at, tick_t = tick_at[order], tick_t[order]
         ticks: dict[int, list[float]] = {}
         for i, tick in zip(tick_at.tolist(), tick_t.tolist(), strict=True):
             ticks.setdefault(i, []).append(tick)
@@ -278,7 +281,9 @@ class BulkPipeline:
         # each signal's state before each frame with ticks due (what the gate sees)
         due = np.array(sorted(ticks), dtype=np.int64)
         due_seg = np.searchsorted(jumps_arr, due, side="right")
-        self._ticks = {i: (k, ticks[i]) for k, i in enumerate(due.tolist())}
+        first = np.searchsorted(tick_at, due, side="left").tolist()
+        self._ticks = {i: (k, ticks[i], first[k]) for k, i in enumerate(due.tolist())}
+        self._passes(tick_at, tick_t, np.searchsorted(jumps_arr, tick_at, side="right"))
         self._before = [
             (h.signal, h.states(np.searchsorted(h.idx, due, side="left"), due_seg))
             for h in self.histories
@@ -342,6 +347,79 @@ class BulkPipeline:
         if not at:
             return np.empty(0, np.int64), np.empty(0)
         return np.concatenate(at), np.concatenate(times)
+
+    def _passes(self, at: np.ndarray, t: np.ndarray, seg: np.ndarray) -> None:
+        """Per tick (due at time `t` with frame `at`, in segment `seg`): whether the gate passes
+        it for certain where there is a reference torque (`Gate.check` finds nothing), from the
+        signals' states before that frame; and the sample it then is. The gate itself judges
+        the others, so its reasons and counts stay its own."""
+        p = self.pipeline
+        signals = p._signals
+        by_name = signals.by_name
+        of = {id(h.signal): h for h in self.histories}
+        value: dict[str, np.ndarray] = {}
+        fresh: dict[str, np.ndarray] = {}
+        engine_sa = np.full(len(at), NO_SOURCE)
+        held = {name: (sig, signals.stale_s[name]) for name, sig in by_name.items()}
+        if signals.wheel_slope is not None:
+            held["wheel_slope"] = (signals.wheel_slope, signals.stale_s["speed_mps"])
+        for name, (sig, limit) in held.items():
+            h = of.get(id(sig)) or History(sig)
+            v, t_valid, t_missing, sa = h.columns(np.searchsorted(h.idx, at, side="left"), seg)
+            value[name] = v
+            fresh[name] = (t - t_valid <= limit) & (t_valid >= t_missing)  # Signal.fresh
+            if name == "engine_speed_rpm":
+                engine_sa = sa
+        none = np.zeros(len(at), dtype=bool)
+        clean = np.ones(len(at), dtype=bool)
+        for name in REQUIRED:
+            clean &= fresh.get(name, none)
+        if "wheel_slope" in fresh:  # Signals.accel_implausible
+            mismatch = np.abs(value["accel_mps2"] - value["wheel_slope"]) > MAX_ACCEL_MISMATCH_MPS2
+            clean &= ~(fresh["wheel_slope"] & mismatch)
+        closed = {}
+        for kind, rule in DRIVELINE.items():
+            closed[kind] = np.ones(len(at), dtype=bool)
+            for name, wanted in rule:
+                closed[kind] &= fresh.get(name, none) & (value.get(name, 0.0) == wanted)
+        gearbox = self.config.gearbox
+        if gearbox != "auto":
+            clean &= closed[gearbox]
+        else:  # Gate.gearbox: the clutch while fresh, else lockup once it was ever valid
+            lockup = next(
+                (h for h in self.histories if h.signal is by_name["lockup_engaged"]), None
+            )
+            ever = at > lockup.first_valid if lockup and lockup.first_valid is not None else none
+            converter = np.where(ever, closed["torque_converter"], closed["amt"])
+            clean &= np.where(fresh["clutch_switch"], closed["manual"], converter)
+        gear = np.round(value["current_gear"])
+        clean &= np.isin(gear, sorted(self.config.gated_gears))
+        speed, rpm = value["speed_mps"], value["engine_speed_rpm"]
+        k = self.config.gear_rpm_per_mps
+        if k:  # Gate._gear_matches
+            checked = (gear >= 1) & (gear <= len(k)) & ~(speed < MIN_RATIO_SPEED_MPS)
+            expected = np.asarray(k)[np.clip(gear, 1, len(k)).astype(np.int64) - 1] * speed
+            matches = np.abs(rpm - expected) <= GEAR_RATIO_TOLERANCE * expected
+            clean &= ~checked | matches
+        clean &= value["brake_switch"] == 0.0
+        clean &= ~(speed < p._gate._min_mps) & ~(speed > p._gate._max_mps)
+        if signals.derived is not None:  # Signals.accelerations
+            a_wheel = value["accel_mps2"]
+            known = SENSED_ACCEL in fresh
+            sensed = np.where(fresh[SENSED_ACCEL], value[SENSED_ACCEL], math.nan) if known else None
+        else:
+            wheel = fresh.get("wheel_slope", none)
+            a_wheel = np.where(wheel, value.get("wheel_slope", 0.0), math.nan)
+            sensed = value["accel_mps2"]
+        columns = [speed, value["accel_mps2"], rpm, value["actual_torque_pct"]]
+        columns += [
+            value["pedal_pct"],
+            a_wheel,
+            np.full(len(at), math.nan) if sensed is None else sensed,
+        ]
+        self._clean: list[bool] = clean.tolist()
+        self._engine_sa: list[int] = engine_sa.tolist()
+        self._samples = list(zip(*(c.tolist() for c in columns), strict=True))
 
     def _signals(
         self,
@@ -470,11 +548,24 @@ class BulkPipeline:
         out: list[Window] = []
         due = self._ticks.get(i)
         if due is not None:
-            j, ticks = due
-            for sig, states in self._before:
-                sig.value, sig.t_valid, sig.t_missing, sig.sa = states[j]
-            for tick in ticks:
-                window = p._sample(tick)
+            j, ticks, first = due
+            engine_rpm = p._signals.by_name["engine_speed_rpm"]
+            loaded = False
+            for n, tick in enumerate(ticks, first):
+                ref = None
+                if self._clean[n]:
+                    engine_rpm.sa = self._engine_sa[n]
+                    ref = p.reference_torque()
+                if ref is not None:  # the gate passes it: the sample as `_sample` makes it
+                    speed, accel, rpm, torque_pct, pedal, a_wheel, sensed = self._samples[n]
+                    row = (speed, accel, rpm, torque_pct / 100.0 * ref, pedal, a_wheel, sensed)
+                    window = p._accept(tick, row, "")
+                else:  # the gate's own check, on the signals as they stand
+                    if not loaded:
+                        for sig, states in self._before:
+                            sig.value, sig.t_valid, sig.t_missing, sig.sa = states[j]
+                        loaded = True
+                    window = p._sample(tick)
                 if window is not None:
                     out.append(window)
         if i in self._tp:

@@ -169,6 +169,10 @@ class Pipeline:
             sig["pedal_pct"].value,
             *self._signals.accelerations(t),
         )
+        return self._accept(t, row, flag)
+
+    def _accept(self, t: float, row: tuple[float, ...], flag: str) -> Window | None:
+        """A sample the gate passed (its row in FEATURES then AUX order) into the windows."""
         self._accepted += 1
         window = self._buffer.add(t, row, flag)
         if window is not None:
