@@ -217,6 +217,14 @@ class AggregateConfig:
             raise ValueError(f"Expected mass bounds 0 < low <= high in kg, but got {bounds}.")
 
 
+def _median(values: list[float]) -> float:
+    """np.median's value of a few finite floats (the middle one, or the middle two's mean),
+    without its cost per call."""
+    ordered = sorted(values)
+    half = len(ordered) // 2
+    return ordered[half] if len(ordered) % 2 else (ordered[half - 1] + ordered[half]) / 2.0
+
+
 @dataclass
 class Published:
     """What the product says about the mass right now (`mass_kg` None: not available)."""
@@ -397,9 +405,9 @@ class Aggregator:
             return self._combined
         if not self._history:
             return None, None, 0
-        masses = np.fromiter((m for _, m in self._history), dtype=np.float64)
-        median = float(np.median(masses))
-        spread = MAD_TO_SIGMA * float(np.median(np.abs(masses - median)))
+        masses = [m for _, m in self._history]
+        median = _median(masses)
+        spread = MAD_TO_SIGMA * _median([abs(m - median) for m in masses])
         distinct = 0
         last: float | None = None
         separation = self.config.min_separation_s
