@@ -280,14 +280,9 @@ class BulkPipeline:
         self._ev_t = t[ev]
         # each signal's state before each frame with ticks due (what the gate sees)
         due = np.array(sorted(ticks), dtype=np.int64)
-        due_seg = np.searchsorted(jumps_arr, due, side="right")
         first = np.searchsorted(tick_at, due, side="left").tolist()
-        self._ticks = {i: (k, ticks[i], first[k]) for k, i in enumerate(due.tolist())}
+        self._ticks = {i: (ticks[i], first[k]) for k, i in enumerate(due.tolist())}
         self._passes(tick_at, tick_t, np.searchsorted(jumps_arr, tick_at, side="right"))
-        self._before = [
-            (h.signal, h.states(np.searchsorted(h.idx, due, side="left"), due_seg))
-            for h in self.histories
-        ]
         # the engine speed's source before each BAM frame (whose EC1 it may accept)
         engine = p._signals.by_name["engine_speed_rpm"]
         self._engine: dict[int, tuple[float, float, float, int]] = {}
@@ -349,39 +344,54 @@ class BulkPipeline:
         return np.concatenate(at), np.concatenate(times)
 
     def _passes(self, at: np.ndarray, t: np.ndarray, seg: np.ndarray) -> None:
-        """Per tick (due at time `t` with frame `at`, in segment `seg`): whether the gate passes
-        it for certain where there is a reference torque (`Gate.check` finds nothing), from the
-        signals' states before that frame; and the sample it then is. The gate itself judges
-        the others, so its reasons and counts stay its own."""
+        """Per tick (due at time `t` with frame `at`, in segment `seg`), from the signals' states
+        before that frame: every condition the gate's verdict depends on, as the bits of one
+        number (`_keys`: ticks with the same number, and a reference torque or none, get the
+        same verdict, so the gate itself judges each such case once); whether it passes for
+        certain where there is a reference torque (`_clean`), and the sample it then is."""
         p = self.pipeline
         signals = p._signals
         by_name = signals.by_name
         of = {id(h.signal): h for h in self.histories}
         value: dict[str, np.ndarray] = {}
         fresh: dict[str, np.ndarray] = {}
+        missing: dict[str, np.ndarray] = {}  # "not available" lately (Signals.fresh: invalid)
         engine_sa = np.full(len(at), NO_SOURCE)
+        # the tracked signals' states at each tick, to load where the gate itself judges it
+        self._before: list[tuple[Signal, list[float], list[float], list[float], list[int]]] = []
         held = {name: (sig, signals.stale_s[name]) for name, sig in by_name.items()}
         if signals.wheel_slope is not None:
             held["wheel_slope"] = (signals.wheel_slope, signals.stale_s["speed_mps"])
         for name, (sig, limit) in held.items():
             h = of.get(id(sig)) or History(sig)
             v, t_valid, t_missing, sa = h.columns(np.searchsorted(h.idx, at, side="left"), seg)
+            if id(sig) in of:
+                lists = (v.tolist(), t_valid.tolist(), t_missing.tolist(), sa.tolist())
+                self._before.append((sig, *lists))
             value[name] = v
             fresh[name] = (t - t_valid <= limit) & (t_valid >= t_missing)  # Signal.fresh
+            missing[name] = t - t_missing <= limit
             if name == "engine_speed_rpm":
                 engine_sa = sa
         none = np.zeros(len(at), dtype=bool)
-        clean = np.ones(len(at), dtype=bool)
-        for name in REQUIRED:
-            clean &= fresh.get(name, none)
+        bits: list[np.ndarray] = []
+        for name in dict.fromkeys(
+            (*REQUIRED, *(n for rule in DRIVELINE.values() for n, _ in rule))
+        ):
+            bits += [fresh.get(name, none), missing.get(name, none)]
+        clean = np.logical_and.reduce([fresh.get(name, none) for name in REQUIRED])
         if "wheel_slope" in fresh:  # Signals.accel_implausible
             mismatch = np.abs(value["accel_mps2"] - value["wheel_slope"]) > MAX_ACCEL_MISMATCH_MPS2
-            clean &= ~(fresh["wheel_slope"] & mismatch)
+            implausible = fresh["wheel_slope"] & mismatch
+            bits.append(implausible)
+            clean &= ~implausible
         closed = {}
         for kind, rule in DRIVELINE.items():
             closed[kind] = np.ones(len(at), dtype=bool)
             for name, wanted in rule:
-                closed[kind] &= fresh.get(name, none) & (value.get(name, 0.0) == wanted)
+                holds = value.get(name, np.full(len(at), math.nan)) == wanted
+                bits.append(holds)
+                closed[kind] &= fresh.get(name, none) & holds
         gearbox = self.config.gearbox
         if gearbox != "auto":
             clean &= closed[gearbox]
@@ -390,19 +400,30 @@ class BulkPipeline:
                 (h for h in self.histories if h.signal is by_name["lockup_engaged"]), None
             )
             ever = at > lockup.first_valid if lockup and lockup.first_valid is not None else none
+            bits.append(ever)
             converter = np.where(ever, closed["torque_converter"], closed["amt"])
             clean &= np.where(fresh["clutch_switch"], closed["manual"], converter)
         gear = np.round(value["current_gear"])
-        clean &= np.isin(gear, sorted(self.config.gated_gears))
         speed, rpm = value["speed_mps"], value["engine_speed_rpm"]
+        matches = np.ones(len(at), dtype=bool)
         k = self.config.gear_rpm_per_mps
         if k:  # Gate._gear_matches
             checked = (gear >= 1) & (gear <= len(k)) & ~(speed < MIN_RATIO_SPEED_MPS)
             expected = np.asarray(k)[np.clip(gear, 1, len(k)).astype(np.int64) - 1] * speed
-            matches = np.abs(rpm - expected) <= GEAR_RATIO_TOLERANCE * expected
-            clean &= ~checked | matches
-        clean &= value["brake_switch"] == 0.0
-        clean &= ~(speed < p._gate._min_mps) & ~(speed > p._gate._max_mps)
+            matches = ~checked | (np.abs(rpm - expected) <= GEAR_RATIO_TOLERANCE * expected)
+        conditions = [
+            np.isin(gear, sorted(self.config.gated_gears)),
+            matches,
+            value["brake_switch"] == 0.0,
+            ~(speed < p._gate._min_mps),
+            ~(speed > p._gate._max_mps),
+        ]
+        bits += conditions
+        clean &= np.logical_and.reduce(conditions)
+        assert len(bits) < 63
+        self._keys: list[int] = sum(
+            (b.astype(np.int64) << i for i, b in enumerate(bits)), np.zeros(len(at), np.int64)
+        ).tolist()
         if signals.derived is not None:  # Signals.accelerations
             a_wheel = value["accel_mps2"]
             known = SENSED_ACCEL in fresh
@@ -420,6 +441,7 @@ class BulkPipeline:
         self._clean: list[bool] = clean.tolist()
         self._engine_sa: list[int] = engine_sa.tolist()
         self._samples = list(zip(*(c.tolist() for c in columns), strict=True))
+        self._verdicts: dict[tuple[int, bool], list[str]] = {}
 
     def _signals(
         self,
@@ -548,24 +570,28 @@ class BulkPipeline:
         out: list[Window] = []
         due = self._ticks.get(i)
         if due is not None:
-            j, ticks, first = due
+            ticks, first = due
             engine_rpm = p._signals.by_name["engine_speed_rpm"]
+            flag_only = self.config.flag_only
             loaded = False
             for n, tick in enumerate(ticks, first):
-                ref = None
-                if self._clean[n]:
-                    engine_rpm.sa = self._engine_sa[n]
-                    ref = p.reference_torque()
-                if ref is not None:  # the gate passes it: the sample as `_sample` makes it
+                engine_rpm.sa = self._engine_sa[n]
+                ref = p.reference_torque()
+                if ref is not None and self._clean[n]:  # passed: the sample as `_sample` has it
                     speed, accel, rpm, torque_pct, pedal, a_wheel, sensed = self._samples[n]
                     row = (speed, accel, rpm, torque_pct / 100.0 * ref, pedal, a_wheel, sensed)
                     window = p._accept(tick, row, "")
-                else:  # the gate's own check, on the signals as they stand
-                    if not loaded:
-                        for sig, states in self._before:
-                            sig.value, sig.t_valid, sig.t_missing, sig.sa = states[j]
-                        loaded = True
-                    window = p._sample(tick)
+                else:
+                    case = (self._keys[n], ref is not None)
+                    failing = self._verdicts.get(case)
+                    if failing is None or not failing or failing[0] in flag_only:
+                        if not loaded:  # the gate itself, on the signals as they stand
+                            for sig, v, t_valid, t_missing, sa in self._before:
+                                sig.value, sig.t_valid = v[first], t_valid[first]
+                                sig.t_missing, sig.sa = t_missing[first], sa[first]
+                            loaded = True
+                        failing = self._verdicts[case] = p._gate.check(tick, ref is not None)
+                    window = p._judged(tick, failing, ref)  # refused: reads no signal
                 if window is not None:
                     out.append(window)
         if i in self._tp:

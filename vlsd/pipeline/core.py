@@ -148,7 +148,11 @@ class Pipeline:
 
     def _sample(self, t: float) -> Window | None:
         ref = self.reference_torque()
-        failing = self._gate.check(t, ref is not None)
+        return self._judged(t, self._gate.check(t, ref is not None), ref)
+
+    def _judged(self, t: float, failing: list[str], ref: float | None) -> Window | None:
+        """The sample at t as the gate judged it (`failing`: every condition it failed):
+        refused and counted, or into the windows (flagged where its reason is flag-only)."""
         flag = ""
         reason = failing[0] if failing else None
         if reason is not None and reason in self.config.flag_only:
