@@ -114,14 +114,15 @@ class Layouts:
     """A text's lines (`starts`, `ends` in `raw`) read by layouts: per layout found, the lines
     it took and the fields of each (`taken`); the lines none took, in order (`left`)."""
 
-    raw: bytes
+    raw: np.ndarray  # the text's bytes (uint8)
     starts: np.ndarray
     ends: np.ndarray
     taken: list[tuple[np.ndarray, Any, tuple[np.ndarray, ...]]]
     left: np.ndarray
 
     def line(self, k: int) -> str:
-        return self.raw[self.starts[k] : self.ends[k]].decode("utf-8", errors="replace")
+        text = self.raw[self.starts[k] : self.ends[k]].tobytes()
+        return text.decode("utf-8", errors="replace")
 
 
 SAMPLES = 16  # lines of a group looked at for its commonest layout
@@ -150,14 +151,11 @@ def read_layouts(
     ends = np.append(newline, n_buf)
     if starts[-1] == n_buf:  # nothing after the last newline
         starts, ends = starts[:-1], ends[:-1]
-    raw = buf.tobytes()
-    out = Layouts(raw, starts, ends, [], np.empty(0, np.int64))
+    out = Layouts(buf, starts, ends, [], np.empty(0, np.int64))
     if not len(starts):
         return out
     lengths = ends - starts
-    longest = max(int(lengths.max()), 1)
-    padded = np.concatenate([buf, np.zeros(longest, dtype=np.uint8)])
-    window = np.lib.stride_tricks.sliding_window_view(padded, longest)
+    window: np.ndarray | None = None  # every line's bytes from its start (made when needed)
     left: list[np.ndarray] = []
     order = np.argsort(lengths, kind="stable")
     for group in np.split(order, np.flatnonzero(np.diff(lengths[order])) + 1):
@@ -165,11 +163,15 @@ def read_layouts(
         if len(group) == len(starts) and n_buf == len(starts) * (size + 1):
             rows = buf.reshape(len(starts), size + 1)[:, :size]  # every line alike: no copy
         else:
+            if window is None:
+                longest = max(int(lengths.max()), 1)
+                padded = np.concatenate([buf, np.zeros(longest, dtype=np.uint8)])
+                window = np.lib.stride_tricks.sliding_window_view(padded, longest)
             rows = window[starts[group], :size]
         for _ in range(MAX_LAYOUTS):
             layout = None
             for k in dict.fromkeys((_commonest(rows), 0)):  # the commonest layout first
-                layout = layout_of(raw[starts[group[k]] : ends[group[k]]])
+                layout = layout_of(buf[starts[group[k]] : ends[group[k]]].tobytes())
                 if layout is not None:
                     break
             if layout is None:
@@ -177,10 +179,12 @@ def read_layouts(
             ok, *fields = parse(rows, layout)
             if not ok.any():
                 break
+            if ok.all():  # the whole group: nothing to pick
+                out.taken.append((group, layout, tuple(fields)))
+                group = group[:0]
+                break
             out.taken.append((group[ok], layout, tuple(f[ok] for f in fields)))
             group, rows = group[~ok], rows[~ok]
-            if not len(group):
-                break
         left.append(group)
     out.left = np.sort(np.concatenate(left))
     return out
