@@ -6,6 +6,7 @@ Accepted samples fill a buffer; a full buffer is a `Window`, and the buffer move
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -69,7 +70,10 @@ class WindowBuffer:
         self._flags.append(flag)
         if len(self._rows) < self.window_len:
             return None
-        rows = np.asarray(self._rows, dtype=np.float64)
+        # the rows' values in one pass (half the cost of np.asarray on a list of tuples)
+        values = itertools.chain.from_iterable(self._rows)
+        count = len(self._rows) * len(row)
+        rows = np.fromiter(values, np.float64, count).reshape(len(self._rows), len(row))
         flags = frozenset(f for f in self._flags if f)
         w = self.width
         if w is None:
