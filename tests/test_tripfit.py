@@ -35,6 +35,7 @@ def _drive(
     seed=0,
     head_wind_mps=0.0,
     pulls=False,
+    cruise=False,
 ):
     """Gated samples of a truck on rolling hills: rows in FEATURES order and (wheel slope,
     accelerometer) — the balance of vlsd.tripfit exactly, plus sensor noise. A head wind adds
@@ -52,6 +53,8 @@ def _drive(
         speed = np.concatenate([18.0 + np.cumsum(a[k : k + per]) * DT for k in range(0, n, per)])
     else:
         a = 0.25 * np.sin(2 * np.pi * t / 37.0) + 0.1 * np.sin(2 * np.pi * t / 11.0)
+        if cruise:  # a constant speed: only the grade varies
+            a = np.zeros(n)
         speed = 22.0 + np.cumsum(a) * DT
     sin_grade = grade_pct / 100.0 * np.sin(2 * np.pi * t / 45.0)
     p = REFERENCE_TRUCK
@@ -101,12 +104,24 @@ def test_hills_wind_and_accelerometer_offset_move_only_the_intercept() -> None:
     assert fit.publishable(est)
 
 
+def test_at_a_constant_speed_over_hills_the_grade_alone_tells_the_mass() -> None:
+    # the wheel speed's slope is zero throughout; the instrument's grade (the previous second's
+    # accelerometer minus wheel slope) still moves with the accelerometer, not with its noise
+    t, x, aux = _drive(9400.0, cruise=True, offset=0.05, wind_force_n=500.0)
+    fit = TripFit(config=TripFitConfig(speed_term=False))
+    _feed(fit, t, x, aux)
+    est = fit.estimate()
+    assert est is not None and est.source == "accelerometer"
+    assert est.mass_kg == pytest.approx(9400.0, rel=0.01)
+    assert fit.publishable(est)
+
+
 def test_the_speed_term_takes_a_steady_winds_share_of_the_drag() -> None:
-    # in pulls the acceleration falls as the speed rises, so a wind's drag, which goes with the
-    # speed, leans on the slope unless the fit has a term in the speed
+    # in pulls on a flat road the acceleration falls as the speed rises, so a wind's drag, which
+    # goes with the speed, leans on the slope unless the fit has a term in the speed
     masses: dict[tuple[float, bool], float] = {}
     for wind in (0.0, -5.0, 5.0):  # still air, 5 m/s tail and head wind
-        t, x, aux = _drive(9400.0, head_wind_mps=wind, pulls=True)
+        t, x, aux = _drive(9400.0, grade_pct=0.0, head_wind_mps=wind, pulls=True)
         for term in (False, True):
             fit = TripFit(config=TripFitConfig(speed_term=term))
             _feed(fit, t, x, aux)

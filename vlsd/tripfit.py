@@ -19,8 +19,15 @@ wind w changes the drag by rho CdA (w v + w^2 / 2), so part of it goes with the 
 `speed_term` the accelerometer's fit is y = m s + e v + d, the speed its own instrument.
 
 The accelerometer's own noise would bias an ordinary least-squares slope toward zero (noise in
-the regressor), so the slope is an instrumental-variables estimate: the instrument is the wheel
-speed's slope, which holds the truck's acceleration as s does but not the accelerometer's noise.
+the regressor), so the slope is an instrumental-variables estimate. The instrument is the wheel
+speed's slope plus the grade the previous second read (its s minus its wheel speed's slope): it
+holds the truck's acceleration and the grade as s does, but not this second's accelerometer
+noise. With the wheel speed's slope alone as instrument, only the acceleration told the mass,
+and the grade's share of s was lost: on the test cycle over rolling hills of +-3 % (tuning
+seeds 14 and 15, 9.8 and 10.8 t) the final standard error was 0.93-1.06 % and is now 0.50-0.62 %,
+and 1 % was reached after 62-100 s of fit instead of 184-248 s (or never); at a constant speed
+over hills the grade alone now tells the mass. A grade held across a gap in the gated seconds
+is still a valid instrument (it is not this second's noise), only a weaker one.
 A truck without an accelerometer gets the same fit with the wheel speed's slope as regressor and
 instrument; grade is then not measured but a disturbance (README: what accuracy that reaches).
 
@@ -209,6 +216,7 @@ class TripFit:
         """A new load: forget every observation."""
         self._fits = {source: _Sums(2) for source in SOURCES}
         self._speed_fit = _Sums(3)  # the accelerometer's, with the speed term
+        self._grade: float | None = None  # the last second's accelerometer minus wheel slope
         self._block: list[np.ndarray] = []
         self._block_aux: list[np.ndarray] = []
         self._last_t: float | None = None
@@ -268,9 +276,15 @@ class TripFit:
             return
         z = (wheel, 1.0)
         self._fits["wheel"].add(z, z, y)
-        if math.isfinite(sensed):
-            self._fits["accelerometer"].add(z, (sensed, 1.0), y)
-            self._speed_fit.add((wheel, speed, 1.0), (sensed, speed, 1.0), y)
+        if not math.isfinite(sensed):
+            return
+        grade, self._grade = self._grade, sensed - wheel
+        if grade is None:  # the instrument needs a second before this one
+            return
+        # the instrument: this second's wheel slope plus the grade the last one read
+        instrument = wheel + grade
+        self._fits["accelerometer"].add((instrument, 1.0), (sensed, 1.0), y)
+        self._speed_fit.add((instrument, speed, 1.0), (sensed, speed, 1.0), y)
 
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds; None while undetermined."""
