@@ -278,6 +278,7 @@ class BulkPipeline:
         self._seg = np.searchsorted(jumps_arr, ev, side="right")
         self._ev = ev
         self._ev_t = t[ev]
+        self._ev_times: list[float] = self._ev_t.tolist()
         # each signal's state before each frame with ticks due (what the gate sees)
         due = np.array(sorted(ticks), dtype=np.int64)
         first = np.searchsorted(tick_at, due, side="left").tolist()
@@ -358,7 +359,7 @@ class BulkPipeline:
         missing: dict[str, np.ndarray] = {}  # "not available" lately (Signals.fresh: invalid)
         engine_sa = np.full(len(at), NO_SOURCE)
         # the tracked signals' states at each tick, to load where the gate itself judges it
-        self._before: list[tuple[Signal, list[float], list[float], list[float], list[int]]] = []
+        self._before: list[tuple[Signal, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         held = {name: (sig, signals.stale_s[name]) for name, sig in by_name.items()}
         if signals.wheel_slope is not None:
             held["wheel_slope"] = (signals.wheel_slope, signals.stale_s["speed_mps"])
@@ -366,8 +367,7 @@ class BulkPipeline:
             h = of.get(id(sig)) or History(sig)
             v, t_valid, t_missing, sa = h.columns(np.searchsorted(h.idx, at, side="left"), seg)
             if id(sig) in of:
-                lists = (v.tolist(), t_valid.tolist(), t_missing.tolist(), sa.tolist())
-                self._before.append((sig, *lists))
+                self._before.append((sig, v, t_valid, t_missing, sa))
             value[name] = v
             fresh[name] = (t - t_valid <= limit) & (t_valid >= t_missing)  # Signal.fresh
             missing[name] = t - t_missing <= limit
@@ -461,11 +461,12 @@ class BulkPipeline:
         tp = pdu1 & ((pgn == PGN_TP_CM) | (pgn == PGN_TP_DT))
         sa_all = can_id & 0xFF
         jumps_arr = np.array(jumps, dtype=np.int64)
+        routable = np.where(tp, -1, pgn)  # BAM frames go to the reassembler
         routed = 0
         offered: dict[str, _Offers] = {}
         refused_frames: list[np.ndarray] = []
         for route_pgn, (g, sa_only, fields) in p._routes.items():
-            rows = np.flatnonzero((pgn == route_pgn) & ~tp)
+            rows = np.flatnonzero(routable == route_pgn)
             routed += len(rows)
             if sa_only is not None:
                 keep = sa_all[rows] == sa_only
@@ -476,12 +477,16 @@ class BulkPipeline:
             sa = sa_all[rows]
             seg = np.searchsorted(jumps_arr, rows, side="right")
             refused = np.zeros(len(rows), dtype=bool)
+            t_rows = t[rows]
             for feature, name in fields:
                 fixed = signals.by_name[name].fixed
-                mine = np.ones(len(rows), dtype=bool) if fixed is None else sa == fixed
+                if fixed is None:  # every sender's
+                    offered[name] = _Offers(rows, t_rows, sa, values[feature], seg)
+                    continue
+                mine = sa == fixed
                 refused |= ~mine
                 offered[name] = _Offers(
-                    rows[mine], t[rows[mine]], sa[mine], values[feature][mine], seg[mine]
+                    rows[mine], t_rows[mine], sa[mine], values[feature][mine], seg[mine]
                 )
             refused_frames.append(rows[refused])
         _add(counters, "other_pgn", int(len(t) - routed - tp.sum()))
@@ -587,8 +592,8 @@ class BulkPipeline:
                     if failing is None or not failing or failing[0] in flag_only:
                         if not loaded:  # the gate itself, on the signals as they stand
                             for sig, v, t_valid, t_missing, sa in self._before:
-                                sig.value, sig.t_valid = v[first], t_valid[first]
-                                sig.t_missing, sig.sa = t_missing[first], sa[first]
+                                sig.value, sig.t_valid = v[first].item(), t_valid[first].item()
+                                sig.t_missing, sig.sa = t_missing[first].item(), sa[first].item()
                             loaded = True
                         failing = self._verdicts[case] = p._gate.check(tick, ref is not None)
                     window = p._judged(tick, failing, ref)  # refused: reads no signal
@@ -617,7 +622,7 @@ class BulkPipeline:
             fresh = (self._ev_t - t_valid <= limit) & (t_valid >= t_missing)  # Signal.fresh
             values = [v if f else None for v, f in zip(value.tolist(), fresh.tolist(), strict=True)]
             self._after[name] = values
-        if k < 0 or t_s != self._ev_t[k]:
+        if k < 0 or t_s != self._ev_times[k]:
             raise ValueError(f"Expected the time of the event fed, but got {t_s}.")
         return values[k]
 
