@@ -186,6 +186,7 @@ class BulkSession(Session):
         ids = frames.can_id[rows].tolist()
         tp = bulk.tp_rows
         observed = bulk.observed_rows - hooked - cycles.rows
+        plain = set(events).difference(hooked, cycles.rows)  # J1939, beginning no power cycle
         for row, kind, can_id, t_s in zip(rows, kinds, ids, t[rows].tolist(), strict=True):
             bulk.at(row)
             if row in observed:  # what `feed` does at a frame that changes nothing else
@@ -197,9 +198,15 @@ class BulkSession(Session):
                     yield from self._done()
                     stops = waiting.loading_stops
                 before(row)
-            cycles.row = row
             data = frames.payload(row) if row in tp else b""
-            yield from self.feed(cast(can.Message, _Msg(t_s, can_id, data, kind)))
+            if row in plain:  # what `feed` does at such a frame, without the message
+                self._messages += 1
+                out = self._estimates(bulk.feed(t_s, can_id, data))
+                self._observe(t_s)
+                yield from out
+            else:
+                cycles.row = row
+                yield from self.feed(cast(can.Message, _Msg(t_s, can_id, data, kind)))
             if self._waiting >= MODEL_BATCH or len(self._queue) >= MAX_QUEUE:
                 yield from self._done()
                 stops = waiting.loading_stops
