@@ -114,9 +114,12 @@ aggregation:
   # fused: the network counts where it lies within agreement_sigmas of the fit's uncertainty
   # (its standard error and fit_floor_pct of the mass), once that error is within
   # agreement_max_se_pct; where both count, the network's own error is taken as at least
-  # network_floor_pct of the mass.
+  # network_floor_pct of the mass. Beyond agreement_sigmas, while the fit is publishable, the
+  # network's weight falls linearly to nothing over agreement_taper_sigmas more (0: the fit
+  # alone at once).
   agreement_sigmas: 1.0
   agreement_max_se_pct: 3.0
+  agreement_taper_sigmas: 2.0
   fit_floor_pct: 1.5
   network_floor_pct: 0.5
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds

@@ -229,6 +229,26 @@ def test_fused_weighs_both_where_they_agree() -> None:
     assert (p.mass_kg or 0.0) == pytest.approx(9009.6, abs=0.5)
 
 
+def test_the_taper_takes_the_network_out_smoothly_as_the_fit_moves_away() -> None:
+    def published(fit_kg: float, taper: float) -> tuple[float, str | None]:
+        agg = Aggregator(AggregateConfig(activation=RULE, agreement_taper_sigmas=taper))
+        _network(agg, 9000.0)  # the network's median: 9,005 kg
+        agg.add_fit(_fit(fit_kg, 60.0), publishable=True)
+        p = agg.current()
+        assert p.mass_kg is not None
+        return p.mass_kg, p.source
+
+    fits = np.arange(9005.0, 9800.0, 5.0)  # from agreeing to 5 of the fit's sigmas off
+    for taper, most_step in ((0.0, 100.0), (2.0, 15.0)):
+        values = [published(f, taper) for f in fits]
+        steps = np.abs(np.diff([m for m, _ in values]))
+        # without a taper the fit is published alone the moment it stops agreeing (a jump
+        # of some 130 kg here); with one, it moves by at most three times the fit's 5-kg steps
+        assert (steps.max() > most_step) == (taper == 0.0)
+        assert values[-1] == (fits[-1], "fit")  # far off: the fit alone either way
+        assert values[0][1] == "both"
+
+
 def test_published_from_network_and_fit_ignore_the_other() -> None:
     net = Aggregator(AggregateConfig(activation=RULE, published_from="network"))
     fit = Aggregator(AggregateConfig(activation=RULE, published_from="fit"))

@@ -31,7 +31,9 @@ What is published (`AggregateConfig.published_from`). "network": the windows' me
 against the accelerometer, so grade and a steady wind stay out of the mass) once its standard
 error is within `fit.max_se_pct`. "fused", the default: the fit; before it is sure, the network's
 converged median where it lies within `agreement_sigmas` of the fit's uncertainty (standard error
-and `fit_floor_pct` of the mass), and both weighted where both count. A network trained on flat
+and `fit_floor_pct` of the mass), and both weighted where both count; past agreeing, the
+network's weight falls to nothing over `agreement_taper_sigmas` more, so the published mass does
+not jump to the fit alone the moment the two stop agreeing. A network trained on flat
 roads knows nothing of grades, and a window cannot tell a steady wind from mass: the fit says
 where the network may be believed. `bench/published.py` compares the rules on tuning cycles.
 
@@ -177,6 +179,12 @@ class AggregateConfig:
     # the standard error is within agreement_max_se_pct
     agreement_sigmas: float = 1.0
     agreement_max_se_pct: float = 3.0
+    # "fused": beyond agreement_sigmas, while the fit is publishable, the network still counts
+    # for this many more sigmas, its weight falling linearly to nothing (0: the fit alone at
+    # once). On tuning seed 16 the fit, sure by its standard error but 2 % off on the flat at
+    # 6.9 t, was published alone at 1.5 sigmas from a network 0.6 % off: 2.13 %, with the taper
+    # 0.63 %; seed 14 and the other conditions unchanged (3 sigmas: the head wind 1.54 -> 1.68 %)
+    agreement_taper_sigmas: float = 2.0
     fit_floor_pct: float = 1.5
     # "fused": where the two agree, the network's estimate counts with its spread and this
     # share of the mass as its standard deviation, against the fit's standard error and
@@ -206,6 +214,7 @@ class AggregateConfig:
         for name in (
             "agreement_sigmas",
             "agreement_max_se_pct",
+            "agreement_taper_sigmas",
             "fit_floor_pct",
             "network_floor_pct",
         ):
@@ -340,14 +349,15 @@ class Aggregator:
         if mode == "network":
             return (estimate, spread, "network") if net_ok else None  # type: ignore[return-value]
         assert fit is not None
-        agree = (
-            net_ok
-            and fit.seconds >= cfg.fit.min_seconds
-            and fit.se_pct <= cfg.agreement_max_se_pct
-            and abs((estimate or 0.0) - fit.mass_kg)
-            <= cfg.agreement_sigmas * math.hypot(fit.se_kg, cfg.fit_floor_pct / 100 * fit.mass_kg)
-        )
-        if not agree:  # the network where the fit does not contradict it, or the fit alone
+        # the fit's uncertainty: its standard error and the floor for what its model misses
+        sigma_f = math.hypot(fit.se_kg, cfg.fit_floor_pct / 100 * fit.mass_kg)
+        off = math.inf  # how many sigma_f the network lies from the fit
+        if net_ok and fit.seconds >= cfg.fit.min_seconds and fit.se_pct <= cfg.agreement_max_se_pct:
+            gap = abs((estimate or 0.0) - fit.mass_kg)
+            off = gap / sigma_f if sigma_f > 0 else (0.0 if gap == 0 else math.inf)
+        agree, taper = cfg.agreement_sigmas, cfg.agreement_taper_sigmas
+        if off >= agree + taper or (off > agree and not fit_ok):
+            # the network where the fit does not contradict it, or the fit alone
             return (fit.mass_kg, fit.se_kg, "fit") if fit_ok else None
         assert estimate is not None and spread is not None
         if not fit_ok:
@@ -356,9 +366,12 @@ class Aggregator:
         # standard error does not show (the network's model error; the fit's driveline and
         # torque-map error, the same floor the agreement test allows it)
         var_n = spread**2 + (cfg.network_floor_pct / 100.0 * estimate) ** 2
-        var_f = fit.se_kg**2 + (cfg.fit_floor_pct / 100.0 * fit.mass_kg) ** 2
-        w = var_f / (var_n + var_f)
-        return w * estimate + (1 - w) * fit.mass_kg, math.sqrt(var_n * w), "both"
+        var_f = sigma_f**2
+        w = var_f / (var_n + var_f)  # the network's weight
+        if off > agree:  # past agreeing: the network's weight falls to nothing over the taper
+            w *= (agree + taper - off) / taper
+        spread_kg = math.sqrt(w * w * var_n + (1 - w) ** 2 * var_f)
+        return w * estimate + (1 - w) * fit.mass_kg, spread_kg, "both"
 
     def _within(self, mass_kg: float) -> bool:
         bounds = self.config.mass_bounds_kg

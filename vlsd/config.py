@@ -475,6 +475,9 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
         "agreement_max_se_pct": sec.real(
             "agreement_max_se_pct", d.agreement_max_se_pct, 0.0, 100.0
         ),
+        "agreement_taper_sigmas": sec.real(
+            "agreement_taper_sigmas", d.agreement_taper_sigmas, 0.0, 100.0
+        ),
         "fit_floor_pct": sec.real("fit_floor_pct", d.fit_floor_pct, 0.0, 100.0),
         "network_floor_pct": sec.real("network_floor_pct", d.network_floor_pct, 0.0, 100.0),
         "min_windows": sec.integer("min_windows", d.min_windows, 1, 1000),

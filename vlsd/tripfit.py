@@ -19,11 +19,14 @@ wind w changes the drag by rho CdA (w v + w^2 / 2), so part of it goes with the 
 `speed_term` the accelerometer's fit is y = m s + e v + d, the speed its own instrument.
 
 The accelerometer's own noise would bias an ordinary least-squares slope toward zero (noise in
-the regressor), so the slope is an instrumental-variables estimate. The instrument is the wheel
-speed's slope plus the grade the previous second read (its s minus its wheel speed's slope): it
-holds the truck's acceleration and the grade as s does, but not this second's accelerometer
-noise. With the wheel speed's slope alone as instrument, only the acceleration told the mass,
-and the grade's share of s was lost: on the test cycle over rolling hills of +-3 % (tuning
+the regressor), so the slope is an instrumental-variables estimate, with two instruments, each
+its own fit, and the one with the smaller standard error used: the wheel speed's slope, which
+holds the truck's acceleration as s does but not the accelerometer's noise; and the wheel
+speed's slope plus the grade the previous second read (its s minus its wheel speed's slope),
+which holds the grade as well, but also the previous second's noise. On a flat road the first is
+the surer (in four 10-s pulls the second's standard error was 2.38 % against 2.18 %); on hills
+the second, since with the wheel speed's slope alone only the acceleration tells the mass and
+the grade's share of s is lost: on the test cycle over rolling hills of +-3 % (tuning
 seeds 14 and 15, 9.8 and 10.8 t) the final standard error was 0.93-1.06 % and is now 0.50-0.62 %,
 and 1 % was reached after 62-100 s of fit instead of 184-248 s (or never); at a constant speed
 over hills the grade alone now tells the mass. A grade held across a gap in the gated seconds
@@ -216,6 +219,8 @@ class TripFit:
         """A new load: forget every observation."""
         self._fits = {source: _Sums(2) for source in SOURCES}
         self._speed_fit = _Sums(3)  # the accelerometer's, with the speed term
+        # the accelerometer's two fits again, the grade in their instrument
+        self._graded = (_Sums(2), _Sums(3))
         self._grade: float | None = None  # the last second's accelerometer minus wheel slope
         self._block: list[np.ndarray] = []
         self._block_aux: list[np.ndarray] = []
@@ -278,13 +283,15 @@ class TripFit:
         self._fits["wheel"].add(z, z, y)
         if not math.isfinite(sensed):
             return
+        self._fits["accelerometer"].add(z, (sensed, 1.0), y)
+        self._speed_fit.add((wheel, speed, 1.0), (sensed, speed, 1.0), y)
         grade, self._grade = self._grade, sensed - wheel
-        if grade is None:  # the instrument needs a second before this one
+        if grade is None:  # the graded instrument needs a second before this one
             return
-        # the instrument: this second's wheel slope plus the grade the last one read
+        # this second's wheel slope plus the grade the last one read
         instrument = wheel + grade
-        self._fits["accelerometer"].add((instrument, 1.0), (sensed, 1.0), y)
-        self._speed_fit.add((instrument, speed, 1.0), (sensed, speed, 1.0), y)
+        self._graded[0].add((instrument, 1.0), (sensed, 1.0), y)
+        self._graded[1].add((instrument, speed, 1.0), (sensed, speed, 1.0), y)
 
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds; None while undetermined."""
@@ -298,6 +305,11 @@ class TripFit:
             if source == "accelerometer" and sums.n < cfg.min_accelerometer_share * wheel_n:
                 continue
             solved = sums.solve()
+            if source == "accelerometer":  # of its two instruments, the surer fit
+                graded = self._graded[1 if with_speed else 0]
+                other = graded.solve()
+                if other is not None and (solved is None or other[2] < solved[2]):
+                    sums, solved = graded, other
             if solved is None:
                 continue
             m, d, se = solved
