@@ -38,6 +38,8 @@ RULES: Mapping[str, AggregateConfig] = {
     "fused, no grade rule": replace(
         DEFAULT, activation=replace(DEFAULT.activation, max_grade_pct=math.inf)
     ),
+    # the fit alone the moment the two stop agreeing (the default before the taper)
+    "fused, no taper": replace(DEFAULT, agreement_taper_sigmas=0.0),
     "fused, 2 sigmas": replace(DEFAULT, agreement_sigmas=2.0),
     "fused, 2 sigmas, fit floor 3 %": replace(DEFAULT, agreement_sigmas=2.0, fit_floor_pct=3.0),
     "fit": replace(DEFAULT, published_from="fit"),
