@@ -96,6 +96,16 @@ ACTIVATION_REASONS = ("pedal_low", "accel_low", "pedal_released", "invalid")
 ON_GRADE = "on_grade"
 
 
+def _mean(values: np.ndarray) -> tuple[float, bool]:
+    """Whether every value is finite and, where they are, `values.mean()` (float64: numpy's sum
+    over the count, as its mean works it out, without its per-call cost)."""
+    if not np.isfinite(values).all():
+        return math.nan, False
+    if values.dtype != np.float64 or not len(values):
+        return float(values.mean()) if len(values) else math.nan, True
+    return float(np.add.reduce(values)) / len(values), True
+
+
 @dataclass(frozen=True)
 class ActivationRule:
     """Which windows the estimate may use: driven on the pedal, accelerating, pedal not let go.
@@ -138,23 +148,24 @@ class ActivationRule:
         if x.ndim != 2 or x.shape[1] != len(FEATURES) or x.shape[0] < 1:
             raise ValueError(f"Expected a window of shape (T, {len(FEATURES)}), but got {x.shape}.")
         pedal = x[:, _PEDAL]
-        accel = x[:, _ACCEL]
-        if not (np.all(np.isfinite(pedal)) and np.all(np.isfinite(accel))):
+        pedal_mean, pedal_finite = _mean(pedal)
+        accel_mean, accel_finite = _mean(x[:, _ACCEL])
+        if not (pedal_finite and accel_finite):
             return "invalid"
-        if float(pedal.mean()) < self.min_mean_pedal_pct:
+        if pedal_mean < self.min_mean_pedal_pct:
             return "pedal_low"
-        if float(accel.mean()) < self.min_mean_accel_mps2:
+        if accel_mean < self.min_mean_accel_mps2:
             return "accel_low"
-        release = float(np.max(np.maximum.accumulate(pedal) - pedal))
+        release = float(np.maximum.reduce(np.maximum.accumulate(pedal) - pedal))
         if release > self.max_pedal_release_pct:
             return "pedal_released"
         if aux is not None and len(x) > 1 and math.isfinite(self.max_grade_pct):
             # the window's mean acceleration is its change of speed over its length (no lag)
-            sensed = aux[1:, 1]
-            if np.all(np.isfinite(sensed)):
+            sensed_mean, sensed_finite = _mean(aux[1:, 1])
+            if sensed_finite:
                 speed = x[:, _SPEED]
                 mean_accel = float(speed[-1] - speed[0]) / ((len(x) - 1) * dt_s)
-                grade_pct = 100.0 * (float(sensed.mean()) - mean_accel) / GRAVITY_MPS2
+                grade_pct = 100.0 * (sensed_mean - mean_accel) / GRAVITY_MPS2
                 if abs(grade_pct) > self.max_grade_pct:
                     return ON_GRADE
         return None
