@@ -85,6 +85,23 @@ def masses(model: LstmModel, windows: list[np.ndarray]) -> list[float]:
     return out
 
 
+class _Moving:
+    """Loading-stop looks in a row with nothing between them in the queue, each finding the truck
+    not at a standstill: to the aggregator they are one look at the latest of their times (each
+    such look only moves its clock forward and ends any standstill)."""
+
+    __slots__ = ("real", "t_s", "speed_mps", "parking_brake")
+
+    def __init__(
+        self, real: Aggregator, t_s: float, speed_mps: float | None, parking_brake: float | None
+    ) -> None:
+        self.real = real
+        self.t_s, self.speed_mps, self.parking_brake = t_s, speed_mps, parking_brake
+
+    def __call__(self) -> None:
+        self.real.observe(self.t_s, self.speed_mps, self.parking_brake)
+
+
 class _Waiting:
     """The aggregator while windows wait for the model: what changes it waits too (`queue`),
     the loading stops are counted at once by a twin that sees only the observations; the rest
@@ -94,14 +111,24 @@ class _Waiting:
         self.real = aggregator
         self.queue = queue
         self.twin = Aggregator(aggregator.config)
+        self._moving: _Moving | None = None
 
     @property
     def loading_stops(self) -> int:
         return self.twin.loading_stops
 
     def observe(self, t_s: float, speed_mps: float | None, parking_brake: float | None) -> None:
-        self.twin.observe(t_s, speed_mps, parking_brake)
-        self.queue.append(partial(self.real.observe, t_s, speed_mps, parking_brake))
+        twin, queue = self.twin, self.queue
+        twin.observe(t_s, speed_mps, parking_brake)
+        if twin._standstill_since is not None:  # at a standstill: the look itself waits
+            queue.append(partial(self.real.observe, t_s, speed_mps, parking_brake))
+            return
+        moving = self._moving
+        if moving is not None and queue and queue[-1] is moving:  # the run goes on
+            moving.t_s = max(moving.t_s, t_s)
+        else:
+            self._moving = _Moving(self.real, t_s, speed_mps, parking_brake)
+            queue.append(self._moving)
 
     def new_estimate(self) -> None:
         self.queue.append(self.real.new_estimate)
