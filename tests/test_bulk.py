@@ -193,11 +193,12 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
-@pytest.mark.parametrize("block", [1 << 20, 97])
+@pytest.mark.parametrize("block, chunk", [(1 << 20, 1 << 14), (1 << 20, 2), (97, 1 << 14)])
 def test_candump_lines_read_as_the_line_parser_reads_them(
-    block: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    block: int, chunk: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr("vlsd.bulk.frames.BLOCK_BYTES", block)  # lines across block ends too
+    monkeypatch.setattr("vlsd.bulk.text.CHUNK_LINES", chunk)  # a layout's lines in chunks too
     text = (
         "(1700000000.000100) can0 18FEF100#0011223344556677 R\n"
         "(1700000000.000200) can0 18FEF100#00112233\r\n"
@@ -220,8 +221,10 @@ def test_candump_lines_read_as_the_line_parser_reads_them(
         "(1700000000.001170) can0 18FEF100#00@1\n"
         "garbage\n"
         "(1700000000.001200) can0 18FEF100#\n"
-        "(1700000000.001300) can0 1FFFFFFF#0102030405060708"
+        "(1700000000.001300) can0 1FFFFFFF#0102030405060708\n"
     )
+    # lines of one layout, many of them (in chunks where `chunk` is small)
+    text += "".join(f"(1700000001.{k:06d}) can0 18FEF1{k:02X}#{k * 997:016X}\n" for k in range(40))
     path = tmp_path / "odd.log.gz"
     with gzip.open(path, "wb") as f:
         f.write(text.encode())
@@ -534,8 +537,9 @@ ASC_LINES = (
     ],
 )
 def test_asc_lines_read_as_python_can_reads_them(
-    extra: str, by_arrays: bool, tmp_path: Path
+    extra: str, by_arrays: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    monkeypatch.setattr("vlsd.bulk.text.CHUNK_LINES", 3)  # a layout's lines in chunks
     path = tmp_path / "hand.asc"
     path.write_text(ASC_HEAD + ASC_LINES + extra + ASC_LINES + "End TriggerBlock\n")
     assert (read_asc(path) is not None) == by_arrays

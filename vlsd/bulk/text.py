@@ -126,6 +126,20 @@ class Layouts:
 
 
 SAMPLES = 16  # lines of a group looked at for its commonest layout
+# lines parsed by arrays at a time: the parsers pass over their rows' columns some tens of times,
+# and the bytes of this many lines (about 1 MB of candump -L) stay in the cache meanwhile (a
+# whole log's do not: candump -L read in chunks takes ~20 % less here)
+CHUNK_LINES = 16384
+
+
+def _parsed(
+    parse: Callable[[np.ndarray, Any], tuple[np.ndarray, ...]], rows: np.ndarray, layout: Any
+) -> tuple[np.ndarray, ...]:
+    """`parse(rows, layout)`, CHUNK_LINES rows at a time (its fields: one row per line)."""
+    if len(rows) <= CHUNK_LINES:
+        return parse(rows, layout)
+    chunks = [parse(rows[k : k + CHUNK_LINES], layout) for k in range(0, len(rows), CHUNK_LINES)]
+    return tuple(np.concatenate(field) for field in zip(*chunks, strict=True))
 
 
 def _commonest(rows: np.ndarray) -> int:
@@ -176,7 +190,7 @@ def read_layouts(
                     break
             if layout is None:
                 break
-            ok, *fields = parse(rows, layout)
+            ok, *fields = _parsed(parse, rows, layout)
             if not ok.any():
                 break
             if ok.all():  # the whole group: nothing to pick
