@@ -162,38 +162,40 @@ class DerivedAccel:
         self._t_ref = t_ref
         self._st = self._sv = self._stt = self._stv = 0.0
 
-    def _add(self, t: float, v: float, sign: float) -> None:
-        dt = t - self._t_ref
-        self._st += sign * dt
-        self._sv += sign * v
-        self._stt += sign * dt * dt
-        self._stv += sign * dt * v
-
     def clear(self) -> None:
         self._hist.clear()
 
     def update(self, t_s: float, speed: float) -> float | None:
-        """Add one speed; the slope over the span, or None while the span is too short."""
+        """Add one speed; the slope over the span, or None while the span is too short. The
+        sums of dt (from the reference time), v, dt * dt and dt * v are worked in locals."""
         hist = self._hist
         if not hist:
             self._clear_sums(t_s)
         hist.append((t_s, speed))
-        self._add(t_s, speed, 1.0)
+        t_ref = self._t_ref
+        dt = t_s - t_ref
+        st, sv = self._st + dt, self._sv + speed
+        stt, stv = self._stt + dt * dt, self._stv + dt * speed
         span = self.span_s
         while hist and hist[0][0] < t_s - span:
             t_old, v_old = hist.popleft()
-            self._add(t_old, v_old, -1.0)
-        if hist[0][0] - self._t_ref > span:  # re-base: exact sums again, once per span
-            self._clear_sums(hist[0][0])
+            dt = t_old - t_ref
+            st, sv, stt, stv = st - dt, sv - v_old, stt - dt * dt, stv - dt * v_old
+        first = hist[0][0]
+        if first - t_ref > span:  # re-base: exact sums again, once per span
+            t_ref = first
+            st = sv = stt = stv = 0.0
             for t, v in hist:
-                self._add(t, v, 1.0)
+                dt = t - t_ref
+                st, sv, stt, stv = st + dt, sv + v, stt + dt * dt, stv + dt * v
+        self._t_ref, self._st, self._sv, self._stt, self._stv = t_ref, st, sv, stt, stv
         n = len(hist)
-        if n < 3 or t_s - hist[0][0] < 0.6 * span:
+        if n < 3 or t_s - first < 0.6 * span:
             return None
-        den = self._stt - self._st * self._st / n
+        den = stt - st * st / n
         if den <= 0:
             return None
-        return (self._stv - self._st * self._sv / n) / den
+        return (stv - st * sv / n) / den
 
 
 class ReferenceTorque:
