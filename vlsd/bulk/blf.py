@@ -64,10 +64,16 @@ def _contents(reader: can.BLFReader) -> bytes | None:
     return b"".join(parts)
 
 
+def _at_every_byte(buf: np.ndarray, dtype: str) -> np.ndarray:
+    """`buf` (contiguous bytes) read as the values of type `dtype` that begin at each of its
+    offsets (an unaligned view, nothing copied)."""
+    size = np.dtype(dtype).itemsize
+    return np.ndarray((max(len(buf) - size + 1, 0),), dtype, buffer=buf, strides=(1,))
+
+
 def _u(buf: np.ndarray, at: np.ndarray, dtype: str) -> np.ndarray:
     """The little-endian field of type `dtype` at each offset `at` of `buf`."""
-    size = np.dtype(dtype).itemsize
-    return np.ascontiguousarray(buf[at[:, None] + np.arange(size)]).view(dtype)[:, 0]
+    return _at_every_byte(buf, dtype)[at]
 
 
 def _objects(buf: np.ndarray) -> np.ndarray | None:
@@ -76,11 +82,7 @@ def _objects(buf: np.ndarray) -> np.ndarray | None:
     n = len(buf)
     if n < BASE.size:
         return np.empty(0, np.int64) if n < 8 else None
-    sig = np.frombuffer(LOBJ, dtype=np.uint8)
-    hit = np.ones(n - 3, dtype=bool)
-    for k in range(4):
-        hit &= buf[k : n - 3 + k] == sig[k]
-    at = np.flatnonzero(hit)
+    at = np.flatnonzero(_at_every_byte(buf, "<u4") == int.from_bytes(LOBJ, "little"))
     at = at[at + BASE.size <= n]
     if not len(at) or at[0] > 4:  # the first one within the padding python-can skips
         return None
@@ -139,7 +141,7 @@ def read_blf(
         raw_id = _u(buf, msg + 4, "<u4").astype(np.int64)
         remote = (msg_flags & REMOTE_FLAG) != 0
         length = np.where(remote, 0, np.minimum(dlc, CAN_BYTES))  # a remote frame: no data
-        data = buf[msg[:, None] + 8 + np.arange(CAN_BYTES)]
+        data = _at_every_byte(buf, f"V{CAN_BYTES}")[msg + 8].view(np.uint8).reshape(-1, CAN_BYTES)
         data = np.where(np.arange(CAN_BYTES) < length[:, None], data, np.uint8(0xFF))
         j1939 = ((raw_id & CAN_MSG_EXT) != 0) & ~remote
         return t, raw_id & 0x1FFFFFFF, data.astype(np.uint8), length, j1939
