@@ -97,7 +97,8 @@ def _by_layout(rows: np.ndarray, layout: Layout) -> tuple[np.ndarray, ...]:
         text = np.concatenate([rows[:, a : a + 2] for a in data_at], axis=1)
         values, bad = hex_bytes(text)
         ok &= ~bad
-        values[np.arange(len(data_at))[None, :] >= length[:, None]] = 0xFF
+        if (length < len(data_at)).any():  # bytes past the DLC's: not the frame's
+            values[np.arange(len(data_at))[None, :] >= length[:, None]] = 0xFF
         data[:, : len(data_at)] = values
     can_id = id_bytes.view(">u4")[:, 0].astype(np.int64)
     return ok, t, can_id, data, length, np.full(n, extended)
