@@ -217,10 +217,10 @@ class TripFit:
 
     def reset(self) -> None:
         """A new load: forget every observation."""
-        self._fits = {source: _Sums(2) for source in SOURCES}
-        self._speed_fit = _Sums(3)  # the accelerometer's, with the speed term
-        # the accelerometer's two fits again, the grade in their instrument
-        self._graded = (_Sums(2), _Sums(3))
+        self._wheel = _Sums(2)
+        # the accelerometer's fits, without and with the speed term, each a pair by instrument:
+        # the wheel slope, and the wheel slope plus the last second's grade
+        self._accelerometer = {term: (_Sums(2 + term), _Sums(2 + term)) for term in (0, 1)}
         self._grade: float | None = None  # the last second's accelerometer minus wheel slope
         self._block: list[np.ndarray] = []
         self._block_aux: list[np.ndarray] = []
@@ -280,39 +280,32 @@ class TripFit:
         if not (math.isfinite(wheel) and math.isfinite(y)):
             return
         z = (wheel, 1.0)
-        self._fits["wheel"].add(z, z, y)
+        self._wheel.add(z, z, y)
         if not math.isfinite(sensed):
             return
-        self._fits["accelerometer"].add(z, (sensed, 1.0), y)
-        self._speed_fit.add((wheel, speed, 1.0), (sensed, speed, 1.0), y)
         grade, self._grade = self._grade, sensed - wheel
-        if grade is None:  # the graded instrument needs a second before this one
-            return
-        # this second's wheel slope plus the grade the last one read
-        instrument = wheel + grade
-        self._graded[0].add((instrument, 1.0), (sensed, 1.0), y)
-        self._graded[1].add((instrument, speed, 1.0), (sensed, speed, 1.0), y)
+        # this second's wheel slope, and it plus the grade the last second read (from the
+        # second one on)
+        instruments = (wheel,) if grade is None else (wheel, wheel + grade)
+        no_term, term = self._accelerometer[0], self._accelerometer[1]
+        for instrument, two, three in zip(instruments, no_term, term, strict=False):
+            two.add((instrument, 1.0), (sensed, 1.0), y)
+            three.add((instrument, speed, 1.0), (sensed, speed, 1.0), y)
 
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds; None while undetermined."""
-        wheel_n = self._fits["wheel"].n
+        wheel_n = self._wheel.n
         cfg = self.config
-        with_speed = cfg.speed_term and wheel_n >= cfg.speed_term_seconds
+        with_speed = int(cfg.speed_term and wheel_n >= cfg.speed_term_seconds)
         for source in SOURCES:
-            sums = self._fits[source]
-            if source == "accelerometer" and with_speed:
-                sums = self._speed_fit
-            if source == "accelerometer" and sums.n < cfg.min_accelerometer_share * wheel_n:
+            fits = self._accelerometer[with_speed] if source == "accelerometer" else (self._wheel,)
+            if fits[0].n < cfg.min_accelerometer_share * wheel_n:
                 continue
-            solved = sums.solve()
-            if source == "accelerometer":  # of its two instruments, the surer fit
-                graded = self._graded[1 if with_speed else 0]
-                other = graded.solve()
-                if other is not None and (solved is None or other[2] < solved[2]):
-                    sums, solved = graded, other
-            if solved is None:
+            # of its instruments' fits, the surer (the first where they are as sure)
+            solved = [(sums, r) for sums in fits if (r := sums.solve()) is not None]
+            if not solved:
                 continue
-            m, d, se = solved
+            sums, (m, d, se) = min(solved, key=lambda fit: fit[1][2])
             if self.calibration is not None:
                 m, se = self.calibration.fit_mass(m, se)
             return FitEstimate(m, se, sums.n, source, d)
