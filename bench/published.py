@@ -23,7 +23,7 @@ from typing import Any
 
 from vlsd.aggregate import ActivationRule, AggregateConfig
 from vlsd.dataset import road_and_wind_spec
-from vlsd.evaluate import CONDITIONS, ROAD_SEED_OFFSET, Condition, PublishedRun, note_published
+from vlsd.evaluate import CONDITIONS, ROAD_SEED_OFFSET, Condition, PublishedWatch
 from vlsd.model import load_model
 from vlsd.models import shipped
 from vlsd.pipeline import PipelineConfig
@@ -67,12 +67,10 @@ def one_cycle(args: tuple[str, float, str, int, bool]) -> tuple[str, float, dict
     spec = road_and_wind_spec(mass, seed, road, wind, road_seed, sensors=SensorConfig(vdc2=vdc2))
     config = PipelineConfig.for_model(model.metadata)
     sessions = {name: Session(model, config, rule) for name, rule in RULES.items()}
-    runs = {name: PublishedRun(mass, None, None, None, None) for name in sessions}
+    watch = PublishedWatch(mass, sessions, spec.start_s)
     for frame in CycleRun(spec).frames():
-        msg = to_message(frame)
-        for name, session in sessions.items():
-            for _window, published in session.feed(msg):
-                note_published(runs[name], session, published.mass_kg, frame[0] - spec.start_s)
+        watch.feed(to_message(frame))
+    runs = watch.runs
     return condition, mass, {n: [r.worst_pct, r.first_gated_s, r.final_kg] for n, r in runs.items()}
 
 

@@ -123,16 +123,21 @@ aggregation:
   fit_floor_pct: 1.5
   network_floor_pct: 0.5
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds
-  # of gated driving; the accelerometer's fit once it has min_accelerometer_share of the
+  # of its own driving; the accelerometer's fit once it has min_accelerometer_share of the
   # seconds (else the wheel speed's, grade not measured). speed_term: the accelerometer's fit
   # takes a term in the speed as well as the intercept, for a steady wind's share of the drag
-  # (rho CdA w v), from speed_term_seconds of gated driving on (a few pulls cannot tell it apart).
+  # (rho CdA w v), from speed_term_seconds of its driving on (a few pulls cannot tell it apart).
+  # Its own gate: the network's, but in every gear whose rotating parts weigh at most
+  # max_rotating_share of the profile's curb mass (the reference truck: 4th to 6th) and at
+  # min_speed_kmh or more.
   fit:
-    max_se_pct: 1.0
+    max_se_pct: 0.6
     min_seconds: 20
     min_accelerometer_share: 0.5
     speed_term: true
     speed_term_seconds: 60
+    max_rotating_share: 0.2
+    min_speed_kmh: 30.0
   # Distinct windows (ending min_separation_s apart) needed before a mass is published.
   min_windows: 3
   # Windows ending this many seconds apart count as distinct (10 s windows: 10 shares no sample).

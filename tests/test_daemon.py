@@ -42,10 +42,11 @@ from vlsd.j1939.ids import (
 )
 from vlsd.j1939.tp import BamReassembler
 from vlsd.publish import PGN_CVW, PGN_VLSD_SOURCES, PGN_VLSD_STATUS
+from vlsd.sim.cycle import SpeedTrace, tailored_wltc
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
-from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+from vlsd.sim.scenario import CycleRun, ManoeuvreRun, RunSpec
 from vlsd.sim.traffic import CAB_CONTROLLER, ENGINE
 from vlsd.statefile import save_state
 
@@ -655,3 +656,24 @@ def test_periodic_groups_sent_on_a_frame_carry_this_periods_data(
     received = [{(d.spn, d.fmi) for d in parse_dm1(p)[1]} for p in dm1_payloads(bus, 1.6)]
     assert len(received) >= 4
     assert all((190, 9) not in codes for codes in received)  # engine speed is arriving
+
+
+def test_the_trip_fit_is_broadcast_between_windows(model_path: Path, tmp_path: Path) -> None:
+    """The tailored WLTC's first 420 s: no top-gear window, but the trip fit (4th to 6th from
+    30 km/h) becomes sure (to 1 % here), and CVW carries it from then on without waiting for a
+    window."""
+    whole = tailored_wltc()
+    keep = whole.t_s <= 420.0
+    trace = SpeedTrace(whole.t_s[keep], whole.speed_mps[keep])
+    frames = list(CycleRun(RunSpec(mass_kg=9300.0, seed=3), trace).frames())
+    t0 = frames[0][0]
+    script = [(t - t0, to_message((t, can_id, data))) for t, can_id, data in frames]
+    sure = {"aggregation": {"fit": {"max_se_pct": 1.0}}}
+    daemon, bus = run_scripted(model_path, tmp_path, ScriptedBus(script, 421.0), **sure)
+    published = daemon.published
+    assert published is not None and published.state == "converged"
+    assert published.source == "fit" and published.windows_used == 0
+    masses = [decode(m)["powered_vehicle_weight_kg"] for _, m in bus.of_pgn(PGN_CVW)]
+    carried = [m for m in masses if m is not None]
+    assert carried and abs(carried[-1] - 9300.0) < 0.015 * 9300.0
+    assert masses[0] is None  # nothing known at the start

@@ -288,3 +288,41 @@ def test_a_speed_jump_no_truck_makes_is_refused() -> None:
     p, _ = run(traffic(15.0, lambda t: jump(t) if 5.0 <= t < 5.05 else CRUISE))
     assert p.stats().events["implausible:speed_mps"] == 1
     assert p.stats().rejections["invalid:speed_mps"] > 0
+
+
+@pytest.mark.parametrize(
+    ("change", "kept"),
+    [
+        ({}, True),  # gated: in windows and for the trip fit
+        ({"ETC2": {"current_gear": 4.0}}, True),  # another gear: the fit picks its own
+        ({"CCVS1": {"speed_mps": 12.0}}, True),  # below the network's speeds: the fit's own rule
+        ({"CCVS1": {"speed_mps": 27.0}}, True),
+        ({"CCVS1": {"brake_switch": 1.0}}, False),  # braking: the wheel force is not the engine's
+        ({"CCVS1": {"clutch_switch": 1.0}}, False),
+        ({"EEC2": {"pedal_pct": None}}, False),
+    ],
+)
+def test_the_trip_fits_samples_are_the_gated_ones_in_any_gear_and_speed(
+    change: Values, kept: bool
+) -> None:
+    p = Pipeline(PipelineConfig(accel_source="vdc2"))
+    rows = p.keep_fit_samples()
+    taken: list[tuple[float, tuple[float, ...]]] = []
+    for t, can_id, data in traffic(15.0, with_values(change)):
+        p.feed(t, can_id, data)
+        taken += rows
+        rows.clear()
+    if not kept:
+        assert taken == []
+        return
+    assert len(taken) > 140  # 10 Hz over 15 s, less the first frames of each group
+    speed = {**CRUISE["CCVS1"], **change.get("CCVS1", {})}["speed_mps"]
+    t0, row = taken[0]
+    assert row[:5] == pytest.approx((speed, 0.3, 1500.0, 600.0, 55.2), abs=0.02)
+    assert len(row) == len(FEATURES) + 2  # then the wheel slope and the accelerometer
+    assert all(b[0] - a[0] == pytest.approx(0.1) for a, b in zip(taken, taken[1:], strict=False))
+
+
+def test_without_asking_no_fit_samples_are_kept() -> None:
+    p, _ = run(traffic(5.0))
+    assert p._fit_rows is None

@@ -14,11 +14,14 @@ from vlsd.aggregate import ActivationRule, AggregateConfig
 from vlsd.errors import DataError
 from vlsd.j1939.codec import Codec
 from vlsd.model import LstmModel, load_model
+from vlsd.models import shipped
 from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.session import Session
+from vlsd.sim.cycle import SpeedTrace, tailored_wltc
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.output import to_message
-from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+from vlsd.sim.scenario import CycleRun, ManoeuvreRun, RunSpec
+from vlsd.tripfit import TripFitConfig
 
 # Thresholds the short simulated manoeuvres here meet (the shipped default asks for more). The
 # tiny model's weights are random, so these tests publish from the network alone: the default
@@ -195,3 +198,23 @@ def test_a_power_cycle_starts_the_next_estimate_as_a_restarted_daemon(
     ]
     assert after[0].state == "held" and after[0].mass_kg == converged.mass_kg
     assert session.stats().events["power_cycles"] == 1
+
+
+def test_the_trip_fit_publishes_from_lower_gears_before_any_gated_window() -> None:
+    """The tailored WLTC's first 420 s never hold the top gear at 60 km/h, but the trip fit's
+    own gate (4th to 6th from 30 km/h) sees enough of its accelerations to publish alone (sure
+    to 1 % here; the default of 0.6 % takes longer)."""
+    whole = tailored_wltc()
+    keep = whole.t_s <= 420.0
+    trace = SpeedTrace(whole.t_s[keep], whole.speed_mps[keep])
+    model = load_model(str(shipped()))
+    sure = AggregateConfig(fit=TripFitConfig(max_se_pct=1.0))
+    session = Session(model, PipelineConfig.for_model(model.metadata), sure)
+    for frame in CycleRun(RunSpec(mass_kg=9300.0, seed=3), trace).frames():
+        session.feed(to_message(frame))
+    stats = session.stats()
+    assert stats.windows == 0 and stats.samples_accepted == 0  # the network saw nothing
+    published = session.current()
+    assert published.state == "converged" and published.source == "fit"
+    assert published.mass_kg is not None
+    assert abs(published.mass_kg - 9300.0) < 0.015 * 9300.0

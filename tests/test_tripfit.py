@@ -74,9 +74,9 @@ def _drive(
     return t, x, aux
 
 
-def _feed(fit: TripFit, t, x, aux, window=100, hop=10):
-    for end in range(window, len(t) + 1, hop):
-        fit.add(float(t[end - 1]), x[end - window : end], aux[end - window : end], DT)
+def _feed(fit: TripFit, t, x, aux):
+    for k in range(len(t)):
+        fit.add_sample(float(t[k]), (*x[k].tolist(), *aux[k].tolist()))
 
 
 def test_sums_recover_an_exact_line() -> None:
@@ -149,22 +149,39 @@ def test_the_speed_term_waits_for_its_seconds() -> None:
     assert a is not None and b is not None and a.seconds < needed
     assert a.mass_kg == b.mass_kg
     for fit in (on, off):
-        fit.add(float(t[-1]), x, aux, DT)
+        _feed(fit, t[short:], x[short:], aux[short:])
     a, b = on.estimate(), off.estimate()
     assert a is not None and b is not None and a.seconds >= needed
     assert a.mass_kg != b.mass_kg
 
 
-def test_overlapping_windows_count_each_sample_once() -> None:
-    t, x, aux = _drive(8000.0, seconds=120)
-    whole, overlapped = TripFit(), TripFit()
-    whole.add(float(t[-1]), x, aux, DT)
-    _feed(overlapped, t, x, aux)
-    a, b = whole.estimate(), overlapped.estimate()
-    assert a is not None and b is not None
-    # the overlapped feed starts at the first window's end: same seconds, same sums
-    assert b.seconds == a.seconds
-    assert b.mass_kg == pytest.approx(a.mass_kg, rel=1e-9)
+def test_whole_seconds_of_light_gears_at_speed_only() -> None:
+    t, x, aux = _drive(8000.0, seconds=60)
+    fit = TripFit()
+    _feed(fit, t, x, aux)
+    assert fit.seconds == 60
+    # a missing sample every 1.5 s: each run of 14 gives one second, its last 4 samples none
+    kept = np.arange(len(t)) % 15 != 14
+    fit = TripFit()
+    _feed(fit, t[kept], x[kept], aux[kept])
+    assert fit.seconds == 40
+    # below the fit's speed (30 km/h): none
+    slow = x.copy()
+    slow[:, FEATURES.index("speed_mps")] = 8.0
+    fit = TripFit()
+    _feed(fit, t, slow, aux)
+    assert fit.seconds == 0
+    # the engine turning as in 2nd gear, whose rotating parts weigh 5.7 t (over 20 % of the
+    # curb mass): none; in 4th (1.1 t) they count
+    p = REFERENCE_TRUCK
+    per_mps = gear_rpm_per_mps(p.gear_ratios, p.final_drive, p.wheel_radius_m)
+    assert TripFit().gears == (4, 5, 6)
+    for gear, seconds in ((2, 0), (4, 60)):
+        geared = x.copy()
+        geared[:, FEATURES.index("engine_speed_rpm")] = per_mps[gear - 1] * x[:, 0]
+        fit = TripFit()
+        _feed(fit, t, geared, aux)
+        assert fit.seconds == seconds
 
 
 def test_without_accelerometer_the_wheel_fit_is_used() -> None:

@@ -29,7 +29,7 @@ from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import write_log
 from vlsd.sim.scenario import TRUTH_COLUMNS, CycleRun, ManoeuvreRun, RunSpec
-from vlsd.tripfit import TripFit
+from vlsd.tripfit import TripFit, TripFitConfig
 from vlsd.truck import REFERENCE_TRUCK
 from vlsd.truck.profile import (
     ProfileError,
@@ -291,17 +291,29 @@ def test_the_tractor_is_gated_in_its_gated_gears_and_replayed_with_its_model(
 def test_the_trip_fit_takes_each_seconds_gear_from_engine_over_wheel_speed(
     tmp_path: Path,
 ) -> None:
-    """Gated in 11th and 12th, the fit reads each second's gear from the ratio; the top gear's
-    ratio for every second takes 11th's wheel force 28 % low (1.28 : 1) and the fit far off."""
+    """Gated in 11th and 12th, the fit reads each second's gear from the ratio (of all the
+    gears) and its wheel force from that gear's; a fit of the top gear alone leaves the 11th's
+    seconds out rather than taking them at the top gear's ratio (28 % low)."""
     windows, _ = gated_windows(tractor_drive(tmp_path), PipelineConfig(top_gear=12, gears=(11, 12)))
-    fits = {gears: TripFit(TRACTOR.params, gears=gears) for gears in ((), (11, 12))}
+    top_only = TripFitConfig(max_rotating_share=0.0)
+    fits = {
+        "both": TripFit(TRACTOR.params, gears=(11, 12)),
+        "top": TripFit(TRACTOR.params, top_only),
+    }
+    assert fits["both"].gears == (7, 8, 9, 10, 11, 12)  # rotating parts within 20 % of curb
+    assert fits["top"].gears == (12,)
+    last = -1.0
     for w in windows:
-        for fit in fits.values():
-            fit.add(w.t_end_s, w.x, w.aux, 0.1)
-    both, top = (fits[g].estimate() for g in ((11, 12), ()))
+        for i, row in enumerate(np.hstack([w.x, w.aux]).tolist()):
+            t = w.t_end_s - 0.1 * (len(w.x) - 1 - i)
+            if t > last + 0.05:  # overlapping windows: each sample once
+                for fit in fits.values():
+                    fit.add_sample(t, tuple(row))
+        last = w.t_end_s
+    both, top = fits["both"].estimate(), fits["top"].estimate()
     assert both is not None and top is not None
     assert abs(both.mass_kg - 30000.0) < 0.05 * 30000.0
-    assert abs(top.mass_kg - 30000.0) > 0.08 * 30000.0
+    assert top.seconds < both.seconds
 
 
 @pytest.mark.parametrize(

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import statistics
 import subprocess
 import sys
@@ -244,4 +245,7 @@ def test_the_demo_drives_the_tractor_with_its_shipped_model(
     assert main(["demo", "--truck", "class5-tractor", "--mass-kg", "27000", "--seed", "1"]) == 0
     out = capsys.readouterr().out
     assert "truck: 27000 kg" in out and "top gear (12th)" in out
-    assert "converging (" in out  # its 12th-gear windows reached the tractor's network
+    # its 12th-gear windows reached the tractor's network (and the trip fit, which reads the
+    # lower gears too, may already be sure)
+    counts = re.findall(r"(?:converging|converged) \((\d+) windows?\)", out)
+    assert counts and int(counts[-1]) > 0

@@ -465,6 +465,8 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
         ),
         speed_term=f.boolean("speed_term", d_f.speed_term),
         speed_term_seconds=f.integer("speed_term_seconds", d_f.speed_term_seconds, 3, 100_000),
+        max_rotating_share=f.real("max_rotating_share", d_f.max_rotating_share, 0.0, 10.0),
+        min_speed_kmh=f.real("min_speed_kmh", d_f.min_speed_kmh, 0.0, 200.0),
     )
     f.done()
     values: dict[str, Any] = {

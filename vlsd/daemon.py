@@ -397,6 +397,7 @@ class Daemon:
                 tx = node.on_frame(now, msg.arbitration_id, bytes(msg.data))
                 self._other_mass(now, msg, node)
             records = session.feed(msg)
+            moved = session.fit_moved()  # the trip fit between windows (lower gears, slow)
             if records and self._empty_watch is not None:
                 self._empty_watch.after_windows(session, records)
         except Exception:  # a bug on odd data must not take the sensor down: count it
@@ -407,6 +408,8 @@ class Daemon:
             return tx
         for _, p in records:
             self._publish(p, node)
+        if moved is not None and not records:
+            self._publish(moved, node)
         if records and not self._torque_checked:
             self._check_reference_torque(session.stats())
         return tx

@@ -19,6 +19,7 @@ when its first value came and its worst error at every moment after that.
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import re
@@ -157,7 +158,7 @@ def condition_cycle(
         for name, m in (published or {}).items()
         for mode in PUBLISHED_FROM
     }
-    runs = {name: PublishedRun(mass_kg, None, None, None, None) for name in sessions}
+    watch = PublishedWatch(mass_kg, sessions, spec.start_s)
     for t_s, can_id, data in run.frames():
         for key, pipeline in pipelines.items():
             for w in pipeline.feed(t_s, can_id, data):
@@ -167,11 +168,8 @@ def condition_cycle(
                     found[key][name] = TestWindow(mass_kg, name, w.x, tuple(sorted(w.flags)), "")
         if not sessions:
             continue
-        msg = to_message((t_s, can_id, data))
-        for name, session in sessions.items():
-            for _estimate, pub in session.feed(msg):
-                note_published(runs[name], session, pub.mass_kg, t_s - spec.start_s)
-    result = CycleResult(mass_kg, published=runs)
+        watch.feed(to_message((t_s, can_id, data)))
+    result = CycleResult(mass_kg, published=watch.runs)
     for key in configs:
         result.windows[key] = [
             found[key].get(tw.name)
@@ -185,6 +183,31 @@ def published_name(model: str, mode: str) -> str:
     """The name of a model's published estimate under one publishing rule (vlsd.aggregate):
     the model's own for the default rule, "N4 network" and the like for the others."""
     return model if mode == AggregateConfig().published_from else f"{model} {mode}"
+
+
+class PublishedWatch:
+    """Sessions fed one cycle's messages, what each publishes folded into its `PublishedRun`:
+    read after each window and once a second of frame time (the trip fit moves between
+    windows too, and the daemon broadcasts once a second)."""
+
+    def __init__(self, mass_kg: float, sessions: Mapping[str, Session], start_s: float) -> None:
+        self.sessions = sessions
+        self.runs = {name: PublishedRun(mass_kg, None, None, None, None) for name in sessions}
+        self.start_s = start_s
+        self._look_s = -math.inf
+
+    def feed(self, msg: Any) -> None:
+        t_s = msg.timestamp
+        look = t_s >= self._look_s
+        if look:
+            self._look_s = math.floor(t_s) + 1.0
+        t_rel = t_s - self.start_s
+        for name, session in self.sessions.items():
+            run = self.runs[name]
+            for _estimate, pub in session.feed(msg):
+                note_published(run, session, pub.mass_kg, t_rel)
+            if look:
+                note_published(run, session, session.current().mass_kg, t_rel)
 
 
 def note_published(run: PublishedRun, session: Session, mass_kg: float | None, t_s: float) -> None:

@@ -176,6 +176,8 @@ class Session:
         self.calibration = calibration  # the truck's correction (vlsd.calibration), if any
         self.config = config
         self._pipeline = Pipeline(config)
+        self._fit_rows = self._pipeline.keep_fit_samples()
+        self._fit_moved = False  # a second into the trip fit since `fit_moved` last asked
         aggregate = aggregate_config or AggregateConfig()
         if not trained_on_flat_roads(model):  # it knows grades: no window refused for one
             activation = replace(aggregate.activation, max_grade_pct=math.inf)
@@ -183,8 +185,10 @@ class Session:
         if aggregate.mass_bounds_kg is None:
             aggregate = replace(aggregate, mass_bounds_kg=model_mass_bounds(model))
         self._aggregator = Aggregator(aggregate, held_mass_kg)
-        # the trip fit reads every gated sample of the windows, used by the network or not
-        self._fit = TripFit(truck, aggregate.fit, calibration, config.gated_gears)
+        # the trip fit reads every sample of its own gate, in windows or not
+        self._fit = TripFit(
+            truck, aggregate.fit, calibration, config.gated_gears, 1.0 / config.sample_rate_hz
+        )
         self._messages = 0
         self._not_fed: Counter[str] = Counter()  # error frames, 11-bit or remote frames
         self._observe_dt = 1.0 / config.sample_rate_hz
@@ -222,10 +226,38 @@ class Session:
             self._not_fed["not_j1939"] += 1
             return []
         windows = self._pipeline.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data))
-        out = self._estimates(windows)
+        out = self._estimates(self._fitted(windows))
         if usable_time(msg.timestamp):  # a frame dropped for its time tells nothing of now
             self._observe(msg.timestamp)
         return out
+
+    def _fitted(self, windows: list[Window]) -> list[Window]:
+        """The samples for the trip fit since the last frame into it, before the windows the
+        same frame completed (their samples are among them); `windows` handed on."""
+        rows = self._fit_rows
+        if rows:
+            self._fit_step(rows[:])
+            rows.clear()
+        return windows
+
+    def _fit_step(self, rows: list[tuple[float, tuple[float, ...]]]) -> None:
+        """Samples into the trip fit; the aggregator told the fit where a second was completed."""
+        fit = self._fit
+        seconds = fit.seconds
+        for t_s, row in rows:
+            fit.add_sample(t_s, row)
+        if fit.seconds != seconds:
+            fitted = fit.estimate()
+            self._aggregator.add_fit(fitted, fit.publishable(fitted))
+            self._fit_moved = True
+
+    def fit_moved(self) -> Published | None:
+        """What is published now if the trip fit took a second since the last call (it does
+        between windows too: the daemon broadcasts it then), else None."""
+        if not self._fit_moved:
+            return None
+        self._fit_moved = False
+        return self.current()
 
     def _estimates(self, windows: list[Window]) -> list[tuple[WindowEstimate, Published]]:
         """The windows one message completed, each with the model's mass (the bulk path,
@@ -244,11 +276,6 @@ class Session:
     def _estimate(self, window: Window, mass_kg: float) -> tuple[WindowEstimate, Published]:
         """One window and its mass through the trip fit and the aggregator."""
         agg = self._aggregator
-        fit = self._fit
-        if window.aux is not None:
-            fit.add(window.t_end_s, window.x, window.aux, self._observe_dt)
-            fitted = fit.estimate()
-            agg.add_fit(fitted, fit.publishable(fitted))
         used = agg.add_window(window.t_end_s, mass_kg, window.x, window.aux, self._observe_dt)
         reason = None if used else agg.last_reason
         return WindowEstimate(window.t_start_s, window.t_end_s, mass_kg, reason), agg.current()

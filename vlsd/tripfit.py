@@ -34,7 +34,8 @@ is still a valid instrument (it is not this second's noise), only a weaker one.
 A truck without an accelerometer gets the same fit with the wheel speed's slope as regressor and
 instrument; grade is then not measured but a disturbance (README: what accuracy that reaches).
 
-Observations are 1-s means (the pipeline's hop) of consecutive gated samples, so neighbouring
+Observations are 1-s means of consecutive samples of the fit's own gate (`TripFitConfig`: the
+network's gate in more gears and at lower speeds), so neighbouring
 observations are nearly independent and the slope's standard error, from the residuals, means
 what it says. The fit is published when its relative standard error is at most
 `TripFitConfig.max_se_pct` after `min_seconds` of gated driving (`bench/published.py` compares
@@ -66,7 +67,13 @@ CANCELLATION = 1e-6
 
 @dataclass(frozen=True)
 class TripFitConfig:
-    max_se_pct: float = 1.0  # publishable: the slope's standard error within this share
+    # publishable: the slope's standard error within this share. 0.6 % since the fit's own gate
+    # takes in the lower gears: their seconds make it sure early, but less right than its
+    # standard error says (the torque map's error and the wheel slope's lag weigh more there).
+    # On tuning cycles (seeds 14 and 16, 6 masses each, 7 conditions; the published estimate's
+    # worst error after its first value) 1 % gave 5.30 % on the flat and 3.98 % in the head
+    # wind, 0.7 % 2.27 % (+2 % grade), 0.6 % 1.51 %, every cycle publishing.
+    max_se_pct: float = 0.6
     min_seconds: int = 20  # 1-s observations at least before anything is published
     # the accelerometer's fit is used once it has this share of the wheel fit's seconds
     min_accelerometer_share: float = 0.5
@@ -78,10 +85,25 @@ class TripFitConfig:
     # 13 without VDC2: flat 1.98 -> 2.98 %, tail wind 1.82 -> 4.67 %)
     speed_term: bool = True
     speed_term_seconds: int = 60
+    # The fit's own gate, wider than the network's: besides the network's gated samples, any
+    # gear whose rotating parts weigh at most `max_rotating_share` of the curb mass (the error
+    # of a profile's inertias goes into the mass in proportion) at `min_speed_kmh` or more. The
+    # lower gears' accelerations are what tells the mass best: on tuning cycles (seeds 14, 16,
+    # 7.2 and 10.8 t, flat, hills +-3 % and -2 %) the final standard error went from 0.45-0.91 %
+    # (the top gear at 60-95 km/h) to 0.29-0.51 % (the reference truck's gears 4-6 from 30 km/h)
+    # and the worst final error from 1.55 to 0.63 %.
+    max_rotating_share: float = 0.2
+    min_speed_kmh: float = 30.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.max_se_pct) and self.max_se_pct > 0):
             raise ValueError(f"Expected max_se_pct > 0, but got {self.max_se_pct}.")
+        if not (math.isfinite(self.min_speed_kmh) and self.min_speed_kmh >= 0):
+            raise ValueError(f"Expected min_speed_kmh >= 0, but got {self.min_speed_kmh}.")
+        if not (math.isfinite(self.max_rotating_share) and self.max_rotating_share >= 0):
+            raise ValueError(
+                f"Expected max_rotating_share >= 0, but got {self.max_rotating_share}."
+            )
         for name in ("min_seconds", "speed_term_seconds"):
             if getattr(self, name) < 3:
                 raise ValueError(f"Expected {name} >= 3, but got {getattr(self, name)}.")
@@ -196,8 +218,9 @@ def _inverse(m: list[float], k: int) -> list[float] | None:
 
 
 class TripFit:
-    """Feed it gated samples (`add`: network inputs and the pipeline's `aux` accelerations);
-    `estimate()` gives the fit, `publishable()` whether it may be published."""
+    """Feed it samples (`add_sample`: the network's inputs and the pipeline's `aux`
+    accelerations, `dt_s` apart where consecutive); `estimate()` gives the fit,
+    `publishable()` whether it may be published."""
 
     def __init__(
         self,
@@ -205,14 +228,28 @@ class TripFit:
         config: TripFitConfig | None = None,
         calibration: Any = None,
         gears: tuple[int, ...] = (),
+        dt_s: float = 0.1,
     ) -> None:
         self.config = config or TripFitConfig()
+        cfg = self.config
         self.model = DrivelineModel.of(params, params.top_gear)
-        # the gated gears (empty: the top gear alone), each second's the one its engine speed
-        # over wheel speed gives
-        self.gears = gears or (params.top_gear,)
+        # the fit's gears: the network's gated ones (`gears`; empty: the top gear) and every
+        # gear light enough in its rotating parts; each second's the one its engine speed over
+        # wheel speed gives, of all the truck's gears
+        light = cfg.max_rotating_share * params.curb_mass_kg
+        self.gears = tuple(
+            sorted(
+                set(gears or (params.top_gear,)).union(
+                    g for g in range(1, params.top_gear + 1) if params.rotating_mass_kg(g) <= light
+                )
+            )
+        )
+        self._all_gears = tuple(range(1, len(params.gear_ratios) + 1))
         self._models = {g: DrivelineModel.of(params, g) for g in self.gears}
+        self._min_mps = cfg.min_speed_kmh / 3.6
         self.calibration = calibration  # vlsd.calibration.Calibration (fit_features, fit_mass)
+        self.dt_s = dt_s
+        self._per_block = max(1, round(1.0 / dt_s))
         self.reset()
 
     def reset(self) -> None:
@@ -222,47 +259,30 @@ class TripFit:
         # the wheel slope, and the wheel slope plus the last second's grade
         self._accelerometer = {term: (_Sums(2 + term), _Sums(2 + term)) for term in (0, 1)}
         self._grade: float | None = None  # the last second's accelerometer minus wheel slope
-        self._block: list[np.ndarray] = []
-        self._block_aux: list[np.ndarray] = []
+        self._block: list[tuple[float, ...]] = []  # the second so far
         self._last_t: float | None = None
 
-    def add(self, t_s: float, x: np.ndarray, aux: np.ndarray, dt: float) -> None:
-        """Consecutive gated samples ending at t_s (rows of `x` in FEATURES order, `aux` in
-        vlsd.pipeline.windows.AUX order), `dt` apart. Rows at or before the last one added are
-        skipped, so overlapping windows can be fed whole."""
-        n = x.shape[0]
-        t_s = float(t_s)
-        # row i is at t_s - dt * (n - 1 - i): the new ones are those after the last one added
-        start = 0
-        if self._last_t is not None:
-            after = self._last_t + 0.5 * dt
-            start = n
-            while start > 0 and t_s - dt * (n - start) > after:
-                start -= 1
-            if start == n:
-                return
-            if t_s - dt * (n - 1 - start) > self._last_t + 1.5 * dt:  # a gap: not whole
-                self._block, self._block_aux = [], []
-        else:
-            self._block, self._block_aux = [], []
-        self._last_t = t_s
-        per_block = max(1, round(1.0 / dt))
-        block, block_aux = self._block, self._block_aux  # the second so far, in pieces
-        have = sum(len(piece) for piece in block)
-        while start < n:
-            end = min(n, start + per_block - have)
-            block.append(x[start:end])
-            block_aux.append(aux[start:end])
-            have += end - start
-            start = end
-            if have == per_block:
-                whole = len(block) == 1
-                self._observe(
-                    block[0] if whole else np.concatenate(block),
-                    block_aux[0] if whole else np.concatenate(block_aux),
-                )
-                block, block_aux, have = [], [], 0
-        self._block, self._block_aux = block, block_aux
+    @property
+    def seconds(self) -> int:
+        """1-s observations so far."""
+        return self._wheel.n
+
+    def add_sample(self, t_s: float, row: tuple[float, ...]) -> None:
+        """One sample at t_s (FEATURES then vlsd.pipeline.windows.AUX order). Consecutive ones
+        (`dt_s` apart) make up the 1-s observations; a gap, or a sample below the fit's speed,
+        ends the second so far unfinished."""
+        last, self._last_t = self._last_t, t_s
+        block = self._block
+        if last is not None and t_s - last > 1.5 * self.dt_s:
+            block.clear()
+        if not row[_SPEED] >= self._min_mps:
+            block.clear()
+            return
+        block.append(row)
+        if len(block) == self._per_block:
+            whole = np.array(block)
+            block.clear()
+            self._observe(whole[:, : len(FEATURES)], whole[:, len(FEATURES) :])
 
     def _observe(self, rows: np.ndarray, aux: np.ndarray) -> None:
         """One second's samples: the force per sample (the driveline model is not linear in
@@ -272,7 +292,10 @@ class TripFit:
         n = len(rows)
         speed_col, rpm_col = rows[:, _SPEED], rows[:, _RPM]
         speed, rpm = sum(speed_col.tolist()) / n, sum(rpm_col.tolist()) / n
-        k = self._models[self.model.params.nearest_gear(speed, rpm, self.gears)]
+        gear = self.model.params.nearest_gear(speed, rpm, self._all_gears)
+        k = self._models.get(gear)
+        if k is None:  # a gear too heavy in its rotating parts for the fit
+            return
         force = sum(k.net_force_n(speed_col, rpm_col, rows[:, _TORQUE]).tolist()) / n
         wheel_col, sensed_col = aux.T.tolist()
         wheel, sensed = sum(wheel_col) / n, sum(sensed_col) / n

@@ -582,9 +582,11 @@ class BulkPipeline:
             for n, tick in enumerate(ticks, first):
                 engine_rpm.sa = self._engine_sa[n]
                 ref = p.reference_torque()
-                if ref is not None and self._clean[n]:  # passed: the sample as `_sample` has it
+                row = None  # the sample as `_sample` has it
+                if ref is not None:
                     speed, accel, rpm, torque_pct, pedal, a_wheel, sensed = self._samples[n]
                     row = (speed, accel, rpm, torque_pct / 100.0 * ref, pedal, a_wheel, sensed)
+                if row is not None and self._clean[n]:  # passed
                     window = p._accept(tick, row, "")
                 else:
                     case = (self._keys[n], ref is not None)
@@ -596,7 +598,7 @@ class BulkPipeline:
                                 sig.t_missing, sig.sa = t_missing[first].item(), sa[first].item()
                             loaded = True
                         failing = self._verdicts[case] = p._gate.check(tick, ref is not None)
-                    window = p._judged(tick, failing, ref)  # refused: reads no signal
+                    window = p._judged(tick, failing, ref, row)  # reads no signal
                 if window is not None:
                     out.append(window)
         if i in self._tp:
@@ -628,6 +630,9 @@ class BulkPipeline:
 
     def new_load(self) -> None:
         self.pipeline.new_load()
+
+    def keep_fit_samples(self) -> list[tuple[float, tuple[float, ...]]]:
+        return self.pipeline.keep_fit_samples()
 
     def stats(self) -> PipelineStats:
         return self.pipeline.stats()

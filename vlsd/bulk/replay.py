@@ -165,6 +165,13 @@ class BulkSession(Session):
         self._waiting += len(windows)
         return []
 
+    def _fit_step(self, rows: list[tuple[float, tuple[float, ...]]]) -> None:
+        """The trip fit's samples wait with the windows (not with a calibration's path)."""
+        if self.calibration is not None:
+            super()._fit_step(rows)
+            return
+        self._queue.append(partial(Session._fit_step, self, rows))
+
     def _done(self) -> list[tuple[WindowEstimate, Published]]:
         """Everything waiting, in order: the windows with their masses, one model call per
         MODEL_BATCH of them."""
@@ -201,6 +208,7 @@ class BulkSession(Session):
         stops = 0  # the loading stops when the queue was last done
         bulk = BulkPipeline(self.config)
         self._pipeline = cast(Any, bulk)
+        self._fit_rows = bulk.keep_fit_samples()
         events = bulk.prepare(frames)
         t = frames.t
         usable = np.flatnonzero((t >= 0.0) & (t <= MAX_TIMESTAMP_S))
@@ -228,7 +236,7 @@ class BulkSession(Session):
             data = frames.payload(row) if row in tp else b""
             if row in plain:  # what `feed` does at such a frame, without the message
                 self._messages += 1
-                out = self._estimates(bulk.feed(t_s, can_id, data))
+                out = self._estimates(self._fitted(bulk.feed(t_s, can_id, data)))
                 self._observe(t_s)
                 yield from out
             else:

@@ -27,6 +27,9 @@ from vlsd.pipeline.signals import (
 )
 from vlsd.pipeline.windows import Grid, Window, WindowBuffer
 
+# The gate's reasons a sample may fail and still go to the trip fit, which has a gate of its
+# own for gears and speeds (vlsd.tripfit.TripFitConfig): every other condition holds.
+FIT_TOLERATED = frozenset({"not_top_gear", "speed_low", "speed_high"})
 BACKWARD_TOLERANCE_S = 0.01  # loggers may reorder frames of different channels this much
 # Frame times a log or a bus can sensibly carry (s since the epoch; 1e10 s is the year 2286).
 MAX_TIMESTAMP_S = 1e10
@@ -81,6 +84,14 @@ class Pipeline:
         self._dt = 1.0 / cfg.sample_rate_hz
         self._grid = Grid(self._dt)
         self._buffer = WindowBuffer(cfg.window_len, cfg.hop_len, self._dt, len(FEATURES))
+        self._fit_rows: list[tuple[float, tuple[float, ...]]] | None = None
+
+    def keep_fit_samples(self) -> list[tuple[float, tuple[float, ...]]]:
+        """From now on, every sample for the trip fit goes into the list returned, as (time,
+        row in FEATURES then AUX order): the gated ones and those failing only FIT_TOLERATED
+        reasons. Whoever asked empties it (nothing is kept until someone asks)."""
+        self._fit_rows = []
+        return self._fit_rows
 
     # -- input
     def feed(self, t_s: float, can_id: int, data: bytes) -> list[Window]:
@@ -150,9 +161,16 @@ class Pipeline:
         ref = self.reference_torque()
         return self._judged(t, self._gate.check(t, ref is not None), ref)
 
-    def _judged(self, t: float, failing: list[str], ref: float | None) -> Window | None:
+    def _judged(
+        self,
+        t: float,
+        failing: list[str],
+        ref: float | None,
+        row: tuple[float, ...] | None = None,
+    ) -> Window | None:
         """The sample at t as the gate judged it (`failing`: every condition it failed):
-        refused and counted, or into the windows (flagged where its reason is flag-only)."""
+        refused and counted, or into the windows (flagged where its reason is flag-only).
+        `row`: the sample, where the caller has it (else read from the signals)."""
         flag = ""
         reason = failing[0] if failing else None
         if reason is not None and reason in self.config.flag_only:
@@ -162,10 +180,17 @@ class Pipeline:
             self._rejections[reason] += 1
             self._conditions.update(failing)
             self._buffer.end()
+            if self._fit_rows is not None and FIT_TOLERATED.issuperset(failing):
+                assert ref is not None  # "no_reference_torque" is not tolerated
+                self._fit_rows.append((t, row or self._row(t, ref)))
             return None
-        sig = self._signals.by_name
         assert ref is not None
-        row = (
+        return self._accept(t, row or self._row(t, ref), flag)
+
+    def _row(self, t: float, ref: float) -> tuple[float, ...]:
+        """The sample at t from the signals held (FEATURES then AUX order)."""
+        sig = self._signals.by_name
+        return (
             sig["speed_mps"].value,
             sig["accel_mps2"].value,
             sig["engine_speed_rpm"].value,
@@ -173,11 +198,12 @@ class Pipeline:
             sig["pedal_pct"].value,
             *self._signals.accelerations(t),
         )
-        return self._accept(t, row, flag)
 
     def _accept(self, t: float, row: tuple[float, ...], flag: str) -> Window | None:
         """A sample the gate passed (its row in FEATURES then AUX order) into the windows."""
         self._accepted += 1
+        if self._fit_rows is not None and (not flag or flag in FIT_TOLERATED):
+            self._fit_rows.append((t, row))
         window = self._buffer.add(t, row, flag)
         if window is not None:
             self._windows += 1
@@ -249,6 +275,7 @@ class PipelineStats:
 
 __all__ = [
     "ACCEL_GROUPS",
+    "FIT_TOLERATED",
     "MAX_TIMESTAMP_S",
     "usable_time",
     "REASONS",
