@@ -42,6 +42,10 @@ RULES: Mapping[str, AggregateConfig] = {
     "fused, no taper": replace(DEFAULT, agreement_taper_sigmas=0.0),
     "fused, 2 sigmas": replace(DEFAULT, agreement_sigmas=2.0),
     "fused, 2 sigmas, fit floor 3 %": replace(DEFAULT, agreement_sigmas=2.0, fit_floor_pct=3.0),
+    # the fit sure at 1 % / 0.7 % of standard error (1 % was the default before the fit's own
+    # gate took in the lower gears)
+    "fused, fit sure at 1 %": replace(DEFAULT, fit=replace(DEFAULT.fit, max_se_pct=1.0)),
+    "fused, fit sure at 0.7 %": replace(DEFAULT, fit=replace(DEFAULT.fit, max_se_pct=0.7)),
     "fit": replace(DEFAULT, published_from="fit"),
     "fused, intercept only": replace(DEFAULT, fit=replace(DEFAULT.fit, speed_term=False)),
     "fit, intercept only": replace(

@@ -27,8 +27,8 @@ with state "held" until a new estimate converges. If a converged estimate later 
 convergence (the spread grows: the load changed unseen), its last converged value is held.
 
 What is published (`AggregateConfig.published_from`). "network": the windows' median as above
-(the paper's way). "fit": the trip fit (vlsd.tripfit: every gated second of the trip, force
-against the accelerometer, so grade and a steady wind stay out of the mass) once its standard
+(the paper's way). "fit": the trip fit (vlsd.tripfit: every second of its own gate in the trip,
+force against the accelerometer, so grade and a steady wind stay out of the mass) once its standard
 error is within `fit.max_se_pct`. "fused", the default: the fit; before it is sure, the network's
 converged median where it lies within `agreement_sigmas` of the fit's uncertainty (standard error
 and `fit_floor_pct` of the mass), and both weighted where both count; past agreeing, the

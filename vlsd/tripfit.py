@@ -1,5 +1,5 @@
-"""The trip fit: the mass from every gated second since the load last changed, with grade, wind
-and rolling resistance kept out of it.
+"""The trip fit: the mass from every second of its own gate since the load last changed, with
+grade, wind and rolling resistance kept out of it.
 
 The truck's longitudinal balance in a closed gear (small grade θ, vlsd.rls's driveline model)::
 
@@ -38,7 +38,7 @@ Observations are 1-s means of consecutive samples of the fit's own gate (`TripFi
 network's gate in more gears and at lower speeds), so neighbouring
 observations are nearly independent and the slope's standard error, from the residuals, means
 what it says. The fit is published when its relative standard error is at most
-`TripFitConfig.max_se_pct` after `min_seconds` of gated driving (`bench/published.py` compares
+`TripFitConfig.max_se_pct` after `min_seconds` of its seconds (`bench/published.py` compares
 the defaults on tuning seeds of the test cycle; `vlsd evaluate --conditions` judges them on its
 own seed).
 """
