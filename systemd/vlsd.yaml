@@ -129,9 +129,13 @@ aggregation:
   # (rho CdA w v), from speed_term_seconds of its driving on (a few pulls cannot tell it apart).
   # Its own gate: the network's, but in every gear whose rotating parts weigh at most
   # max_rotating_share of the profile's curb mass (the reference truck: 4th to 6th) and at
-  # min_speed_kmh or more.
+  # min_speed_kmh or more. Without an accelerometer the wheel speed's fit is used instead:
+  # published within wheel_max_se_pct, and it reads only what the network's gate passed, from
+  # wheel_settle_s after the gate opened.
   fit:
     max_se_pct: 0.6
+    wheel_max_se_pct: 1.0
+    wheel_settle_s: 2.0
     min_seconds: 20
     min_accelerometer_share: 0.5
     speed_term: true

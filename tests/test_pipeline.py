@@ -307,7 +307,7 @@ def test_the_trip_fits_samples_are_the_gated_ones_in_any_gear_and_speed(
 ) -> None:
     p = Pipeline(PipelineConfig(accel_source="vdc2"))
     rows = p.keep_fit_samples()
-    taken: list[tuple[float, tuple[float, ...]]] = []
+    taken: list[tuple[float, tuple[float, ...], bool]] = []
     for t, can_id, data in traffic(15.0, with_values(change)):
         p.feed(t, can_id, data)
         taken += rows
@@ -317,9 +317,11 @@ def test_the_trip_fits_samples_are_the_gated_ones_in_any_gear_and_speed(
         return
     assert len(taken) > 140  # 10 Hz over 15 s, less the first frames of each group
     speed = {**CRUISE["CCVS1"], **change.get("CCVS1", {})}["speed_mps"]
-    t0, row = taken[0]
+    t0, row, _ = taken[0]
     assert row[:5] == pytest.approx((speed, 0.3, 1500.0, 600.0, 55.2), abs=0.02)
     assert len(row) == len(FEATURES) + 2  # then the wheel slope and the accelerometer
+    # whether the network's gate itself passed it (the wheel speed's fit reads only those)
+    assert {gated for _, _, gated in taken} == {not change}
     assert all(b[0] - a[0] == pytest.approx(0.1) for a, b in zip(taken, taken[1:], strict=False))
 
 

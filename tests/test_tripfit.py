@@ -74,9 +74,9 @@ def _drive(
     return t, x, aux
 
 
-def _feed(fit: TripFit, t, x, aux):
+def _feed(fit: TripFit, t, x, aux, gated=True):
     for k in range(len(t)):
-        fit.add_sample(float(t[k]), (*x[k].tolist(), *aux[k].tolist()))
+        fit.add_sample(float(t[k]), (*x[k].tolist(), *aux[k].tolist()), gated)
 
 
 def test_sums_recover_an_exact_line() -> None:
@@ -192,6 +192,20 @@ def test_without_accelerometer_the_wheel_fit_is_used() -> None:
     est = fit.estimate()
     assert est is not None and est.source == "wheel"
     assert est.mass_kg == pytest.approx(8000.0, rel=0.02)
+
+
+def test_without_accelerometer_the_fit_reads_the_settled_gated_seconds_only() -> None:
+    t, x, aux = _drive(8000.0, grade_pct=0.0, seconds=60)
+    aux[:, 1] = math.nan
+    ungated = TripFit()
+    _feed(ungated, t, x, aux, gated=False)  # a lower gear, say: the accelerometer's fit only
+    assert ungated.seconds == 60 and ungated.estimate() is None
+    gated = TripFit()
+    _feed(gated, t, x, aux)
+    est = gated.estimate()
+    # the first two seconds after the gate opened are the shift's in the wheel speed's slope
+    assert est is not None and est.source == "wheel" and est.seconds == 58
+    assert TripFitConfig().wheel_settle_s == 2.0
 
 
 def test_reset_forgets_the_load() -> None:

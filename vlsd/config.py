@@ -467,6 +467,8 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
         speed_term_seconds=f.integer("speed_term_seconds", d_f.speed_term_seconds, 3, 100_000),
         max_rotating_share=f.real("max_rotating_share", d_f.max_rotating_share, 0.0, 10.0),
         min_speed_kmh=f.real("min_speed_kmh", d_f.min_speed_kmh, 0.0, 200.0),
+        wheel_max_se_pct=f.real("wheel_max_se_pct", d_f.wheel_max_se_pct, 0.0, 100.0, lo_open=True),
+        wheel_settle_s=f.real("wheel_settle_s", d_f.wheel_settle_s, 0.0, 60.0),
     )
     f.done()
     values: dict[str, Any] = {

@@ -22,7 +22,7 @@ from vlsd.calibration import Calibration
 from vlsd.errors import DataError
 from vlsd.model import LstmModel, load_model
 from vlsd.pipeline import Pipeline, PipelineConfig
-from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, usable_time
+from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, FitSample, usable_time
 from vlsd.pipeline.reasons import explain_conditions
 from vlsd.pipeline.signals import SignalReport
 from vlsd.pipeline.windows import Window
@@ -240,12 +240,12 @@ class Session:
             rows.clear()
         return windows
 
-    def _fit_step(self, rows: list[tuple[float, tuple[float, ...]]]) -> None:
+    def _fit_step(self, rows: list[FitSample]) -> None:
         """Samples into the trip fit; the aggregator told the fit where a second was completed."""
         fit = self._fit
         seconds = fit.seconds
-        for t_s, row in rows:
-            fit.add_sample(t_s, row)
+        for t_s, row, gated in rows:
+            fit.add_sample(t_s, row, gated)
         if fit.seconds != seconds:
             fitted = fit.estimate()
             self._aggregator.add_fit(fitted, fit.publishable(fitted))

@@ -74,6 +74,14 @@ class TripFitConfig:
     # worst error after its first value) 1 % gave 5.30 % on the flat and 3.98 % in the head
     # wind, 0.7 % 2.27 % (+2 % grade), 0.6 % 1.51 %, every cycle publishing.
     max_se_pct: float = 0.6
+    # the same for the wheel speed's fit (no accelerometer: grade not measured); that fit reads
+    # only the seconds the network's gate passed, from wheel_settle_s after it opened (the
+    # wheel speed's slope still holds the shift before). No VDC2, tuning seed 13 (6.8, 8.8 and
+    # 10.8 t), worst published error flat / head / tail wind: every gated second 1.52 / 2.56 /
+    # 5.45 %, from 1 s 1.28 / 2.11 / 3.21 %, from 2 s 0.46 / 2.02 / 1.90 %, from 3 s 0.46 /
+    # 2.17 / 0.74 %
+    wheel_max_se_pct: float = 1.0
+    wheel_settle_s: float = 2.0
     min_seconds: int = 20  # 1-s observations at least before anything is published
     # the accelerometer's fit is used once it has this share of the wheel fit's seconds
     min_accelerometer_share: float = 0.5
@@ -96,8 +104,12 @@ class TripFitConfig:
     min_speed_kmh: float = 30.0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.max_se_pct) and self.max_se_pct > 0):
-            raise ValueError(f"Expected max_se_pct > 0, but got {self.max_se_pct}.")
+        for name in ("max_se_pct", "wheel_max_se_pct"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"Expected {name} > 0, but got {value}.")
+        if not (math.isfinite(self.wheel_settle_s) and self.wheel_settle_s >= 0):
+            raise ValueError(f"Expected wheel_settle_s >= 0, but got {self.wheel_settle_s}.")
         if not (math.isfinite(self.min_speed_kmh) and self.min_speed_kmh >= 0):
             raise ValueError(f"Expected min_speed_kmh >= 0, but got {self.min_speed_kmh}.")
         if not (math.isfinite(self.max_rotating_share) and self.max_rotating_share >= 0):
@@ -260,25 +272,39 @@ class TripFit:
         self._accelerometer = {term: (_Sums(2 + term), _Sums(2 + term)) for term in (0, 1)}
         self._grade: float | None = None  # the last second's accelerometer minus wheel slope
         self._block: list[tuple[float, ...]] = []  # the second so far
+        self._block_gated = True  # every sample of it gated, from wheel_settle_s of gate on
+        self._gated_since: float | None = None  # the current run of gated samples began
         self._last_t: float | None = None
+        self._seconds = 0  # observations, of the accelerometer's fits or the wheel speed's
 
     @property
     def seconds(self) -> int:
         """1-s observations so far."""
-        return self._wheel.n
+        return self._seconds
 
-    def add_sample(self, t_s: float, row: tuple[float, ...]) -> None:
-        """One sample at t_s (FEATURES then vlsd.pipeline.windows.AUX order). Consecutive ones
-        (`dt_s` apart) make up the 1-s observations; a gap, or a sample below the fit's speed,
-        ends the second so far unfinished."""
+    def add_sample(self, t_s: float, row: tuple[float, ...], gated: bool = True) -> None:
+        """One sample at t_s (FEATURES then vlsd.pipeline.windows.AUX order; `gated`: the
+        network's gate passed it). Consecutive ones (`dt_s` apart) make up the 1-s
+        observations; a gap, or a sample below the fit's speed, ends the second so far
+        unfinished."""
         last, self._last_t = self._last_t, t_s
         block = self._block
         if last is not None and t_s - last > 1.5 * self.dt_s:
             block.clear()
+            self._gated_since = None
+        if not gated:
+            self._gated_since = None
+        elif self._gated_since is None:
+            self._gated_since = t_s
         if not row[_SPEED] >= self._min_mps:
             block.clear()
             return
+        if not block:  # a second begins: for the wheel speed's fit once the gate has settled
+            since = self._gated_since
+            settle = self.config.wheel_settle_s - 1e-9
+            self._block_gated = since is not None and t_s - since >= settle
         block.append(row)
+        self._block_gated = self._block_gated and gated
         if len(block) == self._per_block:
             whole = np.array(block)
             block.clear()
@@ -302,8 +328,14 @@ class TripFit:
         y = force - k.m_rot * wheel
         if not (math.isfinite(wheel) and math.isfinite(y)):
             return
-        z = (wheel, 1.0)
-        self._wheel.add(z, z, y)
+        self._seconds += 1
+        if self._block_gated:
+            # the wheel speed's fit keeps to the network's gate: its slope, the regressor here,
+            # lags the truck by half a second, which the lower gears' accelerations turn into
+            # error (no VDC2, tuning seed 13, all of the fit's gate: flat 2.52 %, nothing at
+            # one of 3 masses, head wind 5.27 %)
+            z = (wheel, 1.0)
+            self._wheel.add(z, z, y)
         if not math.isfinite(sensed):
             return
         grade, self._grade = self._grade, sensed - wheel
@@ -317,13 +349,17 @@ class TripFit:
 
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds; None while undetermined."""
-        wheel_n = self._wheel.n
+        seconds = self._seconds
         cfg = self.config
-        with_speed = int(cfg.speed_term and wheel_n >= cfg.speed_term_seconds)
+        with_speed = int(cfg.speed_term and seconds >= cfg.speed_term_seconds)
         for source in SOURCES:
-            fits = self._accelerometer[with_speed] if source == "accelerometer" else (self._wheel,)
-            if fits[0].n < cfg.min_accelerometer_share * wheel_n:
-                continue
+            fits: tuple[_Sums, ...]
+            if source == "accelerometer":
+                fits = self._accelerometer[with_speed]
+                if fits[0].n < cfg.min_accelerometer_share * seconds:
+                    continue
+            else:
+                fits = (self._wheel,)
             # of its instruments' fits, the surer (the first where they are as sure)
             solved = [(sums, r) for sums in fits if (r := sums.solve()) is not None]
             if not solved:
@@ -340,7 +376,8 @@ class TripFit:
             fit is not None
             and fit.mass_kg > 0
             and fit.seconds >= cfg.min_seconds
-            and fit.se_pct <= cfg.max_se_pct
+            and fit.se_pct
+            <= (cfg.max_se_pct if fit.source == "accelerometer" else cfg.wheel_max_se_pct)
         )
 
 

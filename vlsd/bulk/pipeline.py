@@ -33,7 +33,13 @@ from vlsd.bulk.frames import KIND_J1939, Frames, decode
 from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import PGN_TP_CM, PGN_TP_DT
 from vlsd.pipeline.config import GEAR_RATIO_TOLERANCE, PipelineConfig
-from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, MAX_TIMESTAMP_S, Pipeline, PipelineStats
+from vlsd.pipeline.core import (
+    BACKWARD_TOLERANCE_S,
+    MAX_TIMESTAMP_S,
+    FitSample,
+    Pipeline,
+    PipelineStats,
+)
 from vlsd.pipeline.gate import DRIVELINE, MIN_RATIO_SPEED_MPS, REQUIRED
 from vlsd.pipeline.signals import MAX_ACCEL_MISMATCH_MPS2, NO_SOURCE, SENSED_ACCEL, Signal
 from vlsd.pipeline.windows import Window
@@ -631,7 +637,7 @@ class BulkPipeline:
     def new_load(self) -> None:
         self.pipeline.new_load()
 
-    def keep_fit_samples(self) -> list[tuple[float, tuple[float, ...]]]:
+    def keep_fit_samples(self) -> list[FitSample]:
         return self.pipeline.keep_fit_samples()
 
     def stats(self) -> PipelineStats:

@@ -32,7 +32,7 @@ from vlsd.aggregate import Aggregator, Published
 from vlsd.bulk.frames import KIND_ERROR, KIND_J1939, KIND_OTHER, Frames, read_frames
 from vlsd.bulk.pipeline import BulkPipeline, time_breaks
 from vlsd.model import LstmModel
-from vlsd.pipeline.core import MAX_TIMESTAMP_S
+from vlsd.pipeline.core import MAX_TIMESTAMP_S, FitSample
 from vlsd.pipeline.windows import Window
 from vlsd.replay import Replay, summarise
 from vlsd.session import POWER_CYCLE_GAP_S, PowerCycles, Session, WindowEstimate
@@ -165,7 +165,7 @@ class BulkSession(Session):
         self._waiting += len(windows)
         return []
 
-    def _fit_step(self, rows: list[tuple[float, tuple[float, ...]]]) -> None:
+    def _fit_step(self, rows: list[FitSample]) -> None:
         """The trip fit's samples wait with the windows (not with a calibration's path)."""
         if self.calibration is not None:
             super()._fit_step(rows)

@@ -30,6 +30,7 @@ from vlsd.pipeline.windows import Grid, Window, WindowBuffer
 # The gate's reasons a sample may fail and still go to the trip fit, which has a gate of its
 # own for gears and speeds (vlsd.tripfit.TripFitConfig): every other condition holds.
 FIT_TOLERATED = frozenset({"not_top_gear", "speed_low", "speed_high"})
+FitSample = tuple[float, tuple[float, ...], bool]  # time, row, passed by the gate itself
 BACKWARD_TOLERANCE_S = 0.01  # loggers may reorder frames of different channels this much
 # Frame times a log or a bus can sensibly carry (s since the epoch; 1e10 s is the year 2286).
 MAX_TIMESTAMP_S = 1e10
@@ -84,12 +85,13 @@ class Pipeline:
         self._dt = 1.0 / cfg.sample_rate_hz
         self._grid = Grid(self._dt)
         self._buffer = WindowBuffer(cfg.window_len, cfg.hop_len, self._dt, len(FEATURES))
-        self._fit_rows: list[tuple[float, tuple[float, ...]]] | None = None
+        self._fit_rows: list[FitSample] | None = None
 
-    def keep_fit_samples(self) -> list[tuple[float, tuple[float, ...]]]:
+    def keep_fit_samples(self) -> list[FitSample]:
         """From now on, every sample for the trip fit goes into the list returned, as (time,
-        row in FEATURES then AUX order): the gated ones and those failing only FIT_TOLERATED
-        reasons. Whoever asked empties it (nothing is kept until someone asks)."""
+        row in FEATURES then AUX order, whether the gate passed it): the gated ones and those
+        failing only FIT_TOLERATED reasons. Whoever asked empties it (nothing is kept until
+        someone asks)."""
         self._fit_rows = []
         return self._fit_rows
 
@@ -182,7 +184,7 @@ class Pipeline:
             self._buffer.end()
             if self._fit_rows is not None and FIT_TOLERATED.issuperset(failing):
                 assert ref is not None  # "no_reference_torque" is not tolerated
-                self._fit_rows.append((t, row or self._row(t, ref)))
+                self._fit_rows.append((t, row or self._row(t, ref), False))
             return None
         assert ref is not None
         return self._accept(t, row or self._row(t, ref), flag)
@@ -203,7 +205,7 @@ class Pipeline:
         """A sample the gate passed (its row in FEATURES then AUX order) into the windows."""
         self._accepted += 1
         if self._fit_rows is not None and (not flag or flag in FIT_TOLERATED):
-            self._fit_rows.append((t, row))
+            self._fit_rows.append((t, row, not flag))
         window = self._buffer.add(t, row, flag)
         if window is not None:
             self._windows += 1
@@ -276,6 +278,7 @@ class PipelineStats:
 __all__ = [
     "ACCEL_GROUPS",
     "FIT_TOLERATED",
+    "FitSample",
     "MAX_TIMESTAMP_S",
     "usable_time",
     "REASONS",
