@@ -408,8 +408,8 @@ class Daemon:
             return tx
         for _, p in records:
             self._publish(p, node)
-        if moved is not None and not records:
-            self._publish(moved, node)
+        if moved is not None and not records:  # on the bus; --print keeps a line per window
+            self._publish(moved, node, printed=False)
         if records and not self._torque_checked:
             self._check_reference_torque(session.stats())
         return tx
@@ -479,12 +479,12 @@ class Daemon:
         where = f"SA {node.address} {node.state}" if node.address is not None else node.state
         log.warning("network, last %.0f s: %s; now %s", NETWORK_SUMMARY_S, ", ".join(parts), where)
 
-    def _publish(self, p: Published, node: Node) -> None:
+    def _publish(self, p: Published, node: Node, printed: bool = True) -> None:
         before = self.published
         self.published = p
         node.set_data(PGN_CVW, cvw_payload(p.mass_kg, semitrailer=self._semitrailer))
         node.set_data(PGN_VLSD_STATUS, self._status_data(p))
-        if self.out is not None:
+        if self.out is not None and printed:
             print(format_published(p), file=self.out, flush=True)
         if p.state == "converged" and (before is None or before.state != "converged"):
             log.info(
