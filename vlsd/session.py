@@ -185,13 +185,11 @@ class Session:
         if aggregate.mass_bounds_kg is None:
             aggregate = replace(aggregate, mass_bounds_kg=model_mass_bounds(model))
         self._aggregator = Aggregator(aggregate, held_mass_kg)
+        self._observe_dt = 1.0 / config.sample_rate_hz
         # the trip fit reads every sample of its own gate, in windows or not
-        self._fit = TripFit(
-            truck, aggregate.fit, calibration, config.gated_gears, 1.0 / config.sample_rate_hz
-        )
+        self._fit = TripFit(truck, aggregate.fit, calibration, config.gated_gears, self._observe_dt)
         self._messages = 0
         self._not_fed: Counter[str] = Counter()  # error frames, 11-bit or remote frames
-        self._observe_dt = 1.0 / config.sample_rate_hz
         self._last_observe_t: float | None = None
         self._power_cycles = PowerCycles()
 
@@ -274,7 +272,7 @@ class Session:
             return float("nan")
 
     def _estimate(self, window: Window, mass_kg: float) -> tuple[WindowEstimate, Published]:
-        """One window and its mass through the trip fit and the aggregator."""
+        """One window and its mass through the aggregator (the trip fit has its samples)."""
         agg = self._aggregator
         used = agg.add_window(window.t_end_s, mass_kg, window.x, window.aux, self._observe_dt)
         reason = None if used else agg.last_reason

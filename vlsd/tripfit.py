@@ -272,7 +272,6 @@ class TripFit:
         self._accelerometer = {term: (_Sums(2 + term), _Sums(2 + term)) for term in (0, 1)}
         self._grade: float | None = None  # the last second's accelerometer minus wheel slope
         self._block: list[tuple[float, ...]] = []  # the second so far
-        self._block_gated = True  # every sample of it gated, from wheel_settle_s of gate on
         self._gated_since: float | None = None  # the current run of gated samples began
         self._last_t: float | None = None
         self._seconds = 0  # observations, of the accelerometer's fits or the wheel speed's
@@ -299,18 +298,20 @@ class TripFit:
         if not row[_SPEED] >= self._min_mps:
             block.clear()
             return
-        if not block:  # a second begins: for the wheel speed's fit once the gate has settled
-            since = self._gated_since
-            settle = self.config.wheel_settle_s - 1e-9
-            self._block_gated = since is not None and t_s - since >= settle
         block.append(row)
-        self._block_gated = self._block_gated and gated
         if len(block) == self._per_block:
+            # for the wheel speed's fit: gated throughout, the gate open wheel_settle_s by the
+            # second's first sample (the run of gated samples began before it); samples lie on
+            # a grid dt_s apart, so half a step of tolerance takes the rounding of frame times
+            since = self._gated_since
+            first_t = t_s - (len(block) - 1) * self.dt_s
+            settle = self.config.wheel_settle_s - 0.5 * self.dt_s
+            settled = since is not None and first_t - since >= settle
             whole = np.array(block)
             block.clear()
-            self._observe(whole[:, : len(FEATURES)], whole[:, len(FEATURES) :])
+            self._observe(whole[:, : len(FEATURES)], whole[:, len(FEATURES) :], settled)
 
-    def _observe(self, rows: np.ndarray, aux: np.ndarray) -> None:
+    def _observe(self, rows: np.ndarray, aux: np.ndarray, settled: bool) -> None:
         """One second's samples: the force per sample (the driveline model is not linear in
         torque), then the second's means (plain floats: a second is a handful of samples)."""
         if self.calibration is not None:
@@ -329,7 +330,7 @@ class TripFit:
         if not (math.isfinite(wheel) and math.isfinite(y)):
             return
         self._seconds += 1
-        if self._block_gated:
+        if settled:
             # the wheel speed's fit keeps to the network's gate: its slope, the regressor here,
             # lags the truck by half a second, which the lower gears' accelerations turn into
             # error (no VDC2, tuning seed 13, all of the fit's gate: flat 2.52 %, nothing at
