@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -120,6 +121,31 @@ def test_numpy_equals_torch(hidden_sizes: list[int], window_len: int, n: int) ->
     assert np.max(np.abs(mass_kg - expected_kg)) / span_kg < 1e-5
     assert np.ptp(mass_kg) > 1.0 or n == 1  # the windows are told apart: the test can fail
     assert model.predict_one(x[0]) == pytest.approx(mass_kg[0], abs=1e-9)
+
+
+def test_saturated_gates_equal_torch_without_overflow_warnings() -> None:
+    """Weights so large that the gates' pre-activations pass +-709, where exp(-z) overflows: the
+    sigmoids must come out 0 or 1 as torch's do, with no warning leaking out of the runtime."""
+    torch.manual_seed(3)
+    net = MassNet(5, (16, 16), dropout=0.5).eval()
+    with torch.no_grad():
+        for param in net.parameters():
+            param.uniform_(-300.0, 300.0)
+        net.head.weight.uniform_(-0.05, 0.05)  # keep the output inside the target range
+    meta = make_metadata(20, [16, 16])
+    model = LstmModel(to_numpy_weights(net), meta)
+    norm = meta["normalisation"]
+    low, high = np.array(norm["feature_min"]), np.array(norm["feature_max"])
+    x = np.random.default_rng(3).uniform(low, high, (6, 20, 5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mass_kg = model.predict(x)
+    with torch.no_grad():
+        y_norm = net(torch.from_numpy(((x - low) / (high - low)).astype(np.float32))).numpy()
+    span_kg = norm["target_max_kg"] - norm["target_min_kg"]
+    expected_kg = norm["target_min_kg"] + y_norm.astype(np.float64) * span_kg
+    assert np.all(np.isfinite(mass_kg))
+    assert np.max(np.abs(mass_kg - expected_kg)) / span_kg < 1e-5
 
 
 def test_predict_refuses_bad_windows() -> None:

@@ -14,8 +14,10 @@ arithmetic, is the cost) the layers run as one fused recurrence of 8 numpy calls
   T + K - 1 steps of one small matrix product instead of K * T;
 - each step's product reads [h_{k-1}; x_k; 1] from one buffer, so inputs and biases come in with
   the recurrent term (no separate add), and h_k is written straight into the next slot;
-- sigmoid(z) = 0.5 + 0.5 * tanh(z / 2), so one tanh covers all four gates (the i, f, o rows are
-  halved once at load time);
+- the sigmoids as 1 / (1 + exp(-z)), with the i, f, o rows negated once at load time: on a CPU
+  without AVX-512, numpy's float64 exp is vectorised and its tanh is not (this 2-core AMD EPYC:
+  26 us for exp of 4,096 values, 64-95 us for tanh), so tanh is kept for the g gate and the cell
+  only (a window 1.35-1.6 times faster than one tanh over all four gates, alone or in batches);
 - the state sits next to the gates ([c | g | f | i | o], feature-major) so f*c and i*g are one
   multiply of two adjacent blocks;
 - the input min-max scaling and the target de-scaling are folded into the weights.
@@ -159,7 +161,7 @@ class LstmModel:
                 src = slice(torch_block * hidden, (torch_block + 1) * hidden)
                 first = block_of[gate] * s + offsets[layer]
                 dst = slice(first, first + hidden)
-                scale = 1.0 if gate == "g" else 0.5
+                scale = 1.0 if gate == "g" else -1.0  # the sigmoids read exp(-z)
                 fused[dst, own] = scale * w_hh[src]
                 fused[dst, -1] = scale * b[src]
                 if layer > 0:
@@ -198,24 +200,27 @@ class LstmModel:
         z = np.zeros((5 * s, n))  # [c | g | f | i | o]
         prod = np.empty((2 * s, n))
         tanh_c = np.empty((s, n))
-        c, gates, sig = z[:s], z[s:], z[2 * s :]
+        c, gates, g, sig = z[:s], z[s:], z[s : 2 * s], z[2 * s :]
         c_g, f_i, o = z[: 2 * s], z[2 * s : 4 * s], z[4 * s :]
         fc, ig = prod[:s], prod[s:]
-        half = np.full((3 * s, n), 0.5)  # an array, not a Python float: cheaper per call
+        one = np.ones((3 * s, n))  # an array, not a Python float: cheaper per call
         fused = self._fused
-        dot, tanh, multiply, add = np.dot, np.tanh, np.multiply, np.add  # local: looked up 800x
-        for k, (read, h) in enumerate(zip(reads[:-1], reads[1:, :s], strict=True)):
-            dot(fused, read, out=gates)
-            tanh(gates, out=gates)
-            multiply(sig, half, out=sig)
-            add(sig, half, out=sig)  # f, i, o are sigmoids now; g stays tanh
-            multiply(c_g, f_i, out=prod)  # [c * f | g * i]
-            add(fc, ig, out=c)
-            tanh(c, out=tanh_c)
-            multiply(o, tanh_c, out=h)  # h_k, written where step k + 1 reads it
-            if k < n_layers - 1:  # layers above k have not started: keep their state at zero
-                h[self._offsets[k + 1] :] = 0.0
-                c[self._offsets[k + 1] :] = 0.0
+        dot, tanh, exp, multiply, add = np.dot, np.tanh, np.exp, np.multiply, np.add  # local:
+        divide = np.divide  # each is looked up ~900 times a call
+        with np.errstate(over="ignore"):  # exp(-z) -> inf below z = -709: its sigmoid is 0
+            for k, (read, h) in enumerate(zip(reads[:-1], reads[1:, :s], strict=True)):
+                dot(fused, read, out=gates)
+                tanh(g, out=g)
+                exp(sig, out=sig)
+                add(sig, one, out=sig)
+                divide(one, sig, out=sig)  # f, i, o are sigmoids now
+                multiply(c_g, f_i, out=prod)  # [c * f | g * i]
+                add(fc, ig, out=c)
+                tanh(c, out=tanh_c)
+                multiply(o, tanh_c, out=h)  # h_k, written where step k + 1 reads it
+                if k < n_layers - 1:  # layers above k have not started: keep their state at 0
+                    h[self._offsets[k + 1] :] = 0.0
+                    c[self._offsets[k + 1] :] = 0.0
         last = reads[steps, self._offsets[-2] : s]
         result: np.ndarray = self._head_w @ last + self._head_b
         return result
