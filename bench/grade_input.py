@@ -1,0 +1,152 @@
+"""Does a flat-road network read hills right when its acceleration input carries the grade?
+
+    .venv/bin/python bench/grade_input.py --seed 5 --masses 7200,9000,10600 \
+        --conditions flat,hills1.5,hills3 [--model vlsd/models/N4.npz] [--json out/grade.json]
+
+A network trained on flat roads learns torque against m * (a + g * c_r) plus drag. On a grade the
+truck's force balance has m * (a + g * sin(theta) + g * c_r): the same relation, if the network's
+acceleration input were a + g * sin(theta) instead of the wheel speed's slope a. An accelerometer
+(VDC2) senses a + g * sin(theta) plus its mounting offset, so its difference from the wheel
+slope is the grade plus that offset. This bench cuts the paper's T1-T3 windows of the tailored
+WLTC (the evaluation's pipeline and roads, on seeds of its own) and prints the network's error
+with the acceleration column replaced by:
+
+- `base`: the wheel slope, as shipped;
+- `window`: the wheel slope plus the window's mean of (accelerometer - wheel slope) less the
+  run's true offset (the simulator's, which no truck knows: an upper bound);
+- `trip`: the same less the mean of that difference over the gated samples so far (an offset a
+  truck could estimate);
+- `raw`: the same with no offset removed;
+- `smooth1` / `smooth3`: the wheel slope plus (accelerometer - wheel slope) averaged over 1 s /
+  3 s around each sample, less the true offset.
+
+Measured (issue 9, seed 5 at 7,200 / 9,000 / 10,600 kg, worst |error| % over T1-T3 and masses):
+base flat 1.17, hills +-1.5 % 51.33, +-3 % 52.96; window 4.25 / 5.37 / 22.46; smooth3 3.53 /
+7.59 / 10.29. The grade comes out of the hills' error, but the flat gets worse and none is near
+the 2 % of the issue: the flat-trained network does not take a grade-carrying input as it takes
+the wheel slope (the slope lags the accelerometer by half a second, which a window's mean turns
+into a false grade when the acceleration changes, and the accelerometer's noise enters).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vlsd.dataset import road_and_wind_spec
+from vlsd.evaluate import ROAD_SEED_OFFSET, TEST_WINDOWS, Condition, _window_pipeline
+from vlsd.model import LstmModel, load_model
+from vlsd.models import shipped
+from vlsd.pipeline import PipelineConfig
+from vlsd.sim.scenario import CycleRun
+
+VARIANTS = ("base", "window", "trip", "raw", "smooth1", "smooth3")
+ACCEL_COLUMN = 1  # FEATURES: speed, accel, engine speed, torque, pedal
+
+
+def centred_mean(values: np.ndarray, width: int) -> np.ndarray:
+    """Each sample's mean over `width` samples centred on it (fewer at the window's ends)."""
+    kernel = np.ones(width)
+    total = np.convolve(np.nan_to_num(values), kernel, mode="same")
+    count = np.convolve(np.isfinite(values).astype(float), kernel, mode="same")
+    return total / np.maximum(count, 1.0)
+
+
+def variants(
+    x: np.ndarray, aux: np.ndarray, true_offset: float, trip_offset: float
+) -> dict[str, np.ndarray]:
+    """The window's features under each acceleration input of VARIANTS."""
+    wheel, sensed = aux[:, 0], aux[:, 1]
+    grade = sensed - wheel  # the grade's specific force plus the accelerometer's offset
+    mean = float(np.nanmean(grade))
+    added = {
+        "base": 0.0,
+        "window": mean - true_offset,
+        "trip": mean - trip_offset,
+        "raw": mean,
+        "smooth1": centred_mean(grade, 11) - true_offset,
+        "smooth3": centred_mean(grade, 31) - true_offset,
+    }
+    out = {}
+    for name, extra in added.items():
+        features = x.copy()
+        features[:, ACCEL_COLUMN] = x[:, ACCEL_COLUMN] + extra
+        out[name] = features
+    return out
+
+
+def cycle(model: LstmModel, mass_kg: float, seed: int, condition: str) -> dict[str, Any]:
+    """T1-T3 of one test cycle: the network's error % per variant and window."""
+    config = PipelineConfig.for_model(model.metadata)
+    road_seed = seed + ROAD_SEED_OFFSET
+    road, wind = Condition(condition).specs(road_seed)
+    spec = road_and_wind_spec(mass_kg, seed, road, wind, road_seed)
+    run = CycleRun(spec)
+    pipeline = _window_pipeline(config)
+    rate = config.sample_rate_hz
+    wanted = {round(w.start_s * rate): w.name for w in TEST_WINDOWS[:3]}
+    differences: list[float] = []  # each gated sample's accelerometer - wheel slope, in order
+    found: dict[str, tuple[np.ndarray, np.ndarray, int]] = {}
+    for t_s, can_id, data in run.frames():
+        for w in pipeline.feed(t_s, can_id, data):
+            if w.aux is not None and math.isfinite(d := float(w.aux[-1, 1] - w.aux[-1, 0])):
+                differences.append(d)
+            k = round((w.t_start_s - spec.start_s) * rate)
+            if k in wanted and w.aux is not None:
+                found[wanted[k]] = (w.x.copy(), w.aux.copy(), len(differences))
+    errors: dict[str, dict[str, float]] = {}
+    for name, (x, aux, n) in found.items():
+        trip_offset = float(np.mean(differences[:n])) if n else 0.0
+        feats = variants(x, aux, run.ecus.accel_bias, trip_offset)
+        errors[name] = {
+            v: round(100.0 * (model.predict_one(f) / mass_kg - 1.0), 2) for v, f in feats.items()
+        }
+    return {
+        "mass_kg": mass_kg,
+        "condition": condition,
+        "offset_mps2": run.ecus.accel_bias,
+        "errors": errors,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default=str(shipped()))
+    parser.add_argument("--seed", type=int, default=5, help="cycle k's seed is seed * 1000 + k")
+    parser.add_argument("--masses", default="7200,9000,10600")
+    parser.add_argument("--conditions", default="flat,hills1.5,hills3")
+    parser.add_argument("--json", default="out/bench-grade-input.json")
+    args = parser.parse_args()
+    model = load_model(args.model)
+    masses = [float(m) for m in args.masses.split(",")]
+    rows = []
+    for condition in args.conditions.split(","):
+        for k, mass in enumerate(masses):
+            row = cycle(model, mass, args.seed * 1000 + k, condition)
+            rows.append(row)
+            cells = " | ".join(
+                f"{w} " + " ".join(f"{v} {e:+.2f}" for v, e in errs.items())
+                for w, errs in row["errors"].items()
+            )
+            print(f"{condition} {mass:.0f} kg (offset {row['offset_mps2']:+.4f}): {cells}")
+    print("worst |error| % over T1-T3 and masses:")
+    for condition in args.conditions.split(","):
+        these = [r for r in rows if r["condition"] == condition]
+        worst = {
+            v: max((abs(e[v]) for r in these for e in r["errors"].values()), default=math.nan)
+            for v in VARIANTS
+        }
+        print(f"  {condition}: " + ", ".join(f"{v} {w:.2f}" for v, w in worst.items()))
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"model": args.model, "seed": args.seed, "rows": rows}, indent=2))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
