@@ -9,7 +9,7 @@ The cell is the one of the seed paper, eqs. (14)-(18):
     c_t = f * c_{t-1} + i * g,  h_t = o * tanh(c_t)
 
 For speed on one window (the daemon's case: about 100 steps, where numpy's per-call overhead, not
-arithmetic, is the cost) the layers run as one fused recurrence of 8 numpy calls per step:
+arithmetic, is the cost) the layers run as one fused recurrence of 9 numpy calls per step:
 - layer l handles time step k - l at step k (a wavefront), so T time steps of K layers take
   T + K - 1 steps of one small matrix product instead of K * T;
 - each step's product reads [h_{k-1}; x_k; 1] from one buffer, so inputs and biases come in with
@@ -17,7 +17,8 @@ arithmetic, is the cost) the layers run as one fused recurrence of 8 numpy calls
 - the sigmoids as 1 / (1 + exp(-z)), with the i, f, o rows negated once at load time: on a CPU
   without AVX-512, numpy's float64 exp is vectorised and its tanh is not (this 2-core AMD EPYC:
   26 us for exp of 4,096 values, 64-95 us for tanh), so tanh is kept for the g gate and the cell
-  only (a window 1.35-1.6 times faster than one tanh over all four gates, alone or in batches);
+  only (batches of 16-256 windows 1.25-1.3 times faster than with one tanh over all four gates;
+  one window alone, bound by the calls, as fast as before: bench/inference.py);
 - the state sits next to the gates ([c | g | f | i | o], feature-major) so f*c and i*g are one
   multiply of two adjacent blocks;
 - the input min-max scaling and the target de-scaling are folded into the weights.
