@@ -10,7 +10,10 @@ a refused fit is recorded), then a fourth trip at another mass replayed through 
 daemon's session with each calibration. Figures: the fourth trip's published error (worst after
 the first estimate, and final), before and after. Prints a table, writes out/calibration.json.
 
-    .venv/bin/python bench/calibration.py [--trucks 8] [--workers N]
+    .venv/bin/python bench/calibration.py [--trucks 8] [--workers N] [--gain-error-pct 5]
+
+`--gain-error-pct 0` keeps the engine's torque estimate exact (the same drag and rolling
+resistance per seed): what is left before calibration is then the profile's other errors.
 """
 
 from __future__ import annotations
@@ -45,11 +48,14 @@ VARIANTS: dict[str, tuple[str, ...]] = {
 }
 
 
-def held_out_truck(seed: int) -> tuple[TruckParams, float, dict[str, float]]:
-    """A truck around the profile, and its engine's torque-estimate gain."""
+def held_out_truck(
+    seed: int, gain_error: float = 0.05
+) -> tuple[TruckParams, float, dict[str, float]]:
+    """A truck around the profile, and its engine's torque-estimate gain (drawn within
+    1 +- `gain_error`; the same drag and rolling resistance for a seed whatever that is)."""
     rng = random.Random(seed)
     drag, rolling = rng.uniform(0.8, 1.2), rng.uniform(0.8, 1.2)
-    gain = rng.uniform(0.95, 1.05)
+    gain = rng.uniform(1.0 - gain_error, 1.0 + gain_error)
     p = REFERENCE_TRUCK
     params = replace(
         p,
@@ -76,12 +82,12 @@ def _published_errors(
     return max(errs, key=abs), errs[-1]
 
 
-def one_truck(job: tuple[int, str]) -> dict[str, Any]:
-    seed, model_path = job
+def one_truck(job: tuple[int, str, float]) -> dict[str, Any]:
+    seed, model_path, gain_error = job
     model = load_model(model_path)
     config = PipelineConfig.for_model(model.metadata)
     lo, hi = (float(m) for m in model.metadata["mass_range_kg"])
-    params, gain, drawn = held_out_truck(seed)
+    params, gain, drawn = held_out_truck(seed, gain_error)
     rng = random.Random(seed + 1)
     masses = [lo, (lo + hi) / 2, hi]
     test_mass = rng.choice([lo + 0.25 * (hi - lo), lo + 0.75 * (hi - lo)])
@@ -127,9 +133,18 @@ def main() -> int:
     parser.add_argument("--trucks", type=int, default=8)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--model", default=str(models.shipped()))
+    parser.add_argument(
+        "--gain-error-pct",
+        type=float,
+        default=5.0,
+        help="the torque estimate's gain is drawn within 100 +- this %% (0: exact)",
+    )
     parser.add_argument("--out", default="out/calibration.json")
     args = parser.parse_args()
-    jobs = [(FIRST_SEED + i, args.model) for i in range(args.trucks)]
+    if not 0 <= args.gain_error_pct < 50:
+        parser.error(f"expected --gain-error-pct in [0, 50), but got {args.gain_error_pct}")
+    gain_error = args.gain_error_pct / 100.0
+    jobs = [(FIRST_SEED + i, args.model, gain_error) for i in range(args.trucks)]
     start = time.perf_counter()
     if args.workers > 1:
         from multiprocessing import Pool
