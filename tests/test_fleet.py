@@ -6,7 +6,12 @@ from __future__ import annotations
 import gzip
 import json
 import shutil
+import signal
+import socket
+import subprocess
 import sys
+import tempfile
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -159,6 +164,89 @@ def test_ray_run_equals_serial_run(
     assert fleet_replay(str(listing), "-o", str(out), "--workers", "2", "--masses", masses) == 0
     key = lambda r: (r["log"], r["trip"] or 0)  # noqa: E731
     assert sorted(table(out), key=key) == sorted(serial, key=key)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cli_fleet_replay(*args: str) -> subprocess.CompletedProcess[str]:
+    """`vlsd fleet replay` as its own process, as an outside check calls it (this process may
+    hold the module's local Ray, which a second start would only reuse)."""
+    command = [sys.executable, "-m", "vlsd", "fleet", "replay", *args, *RULE, "--no-progress"]
+    return subprocess.run(command, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster() -> Iterator[str]:
+    """A Ray cluster of its own, as an operator starts one (`ray start --head --block`, another
+    process tree than these tests'); its address. Stopped by SIGINT (it ignores SIGTERM)."""
+    pytest.importorskip("ray")
+    port = _free_port()
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # short: Ray's sockets live under it
+    head = subprocess.Popen(
+        [str(Path(sys.executable).with_name("ray")), "start", "--head", "--block",
+         f"--port={port}", "--num-cpus=2", "--include-dashboard=false",
+         "--disable-usage-stats", f"--temp-dir={temp}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert head.poll() is None, "ray start --head exited"
+                assert time.monotonic() < deadline, "the Ray head did not come up in 120 s"
+                time.sleep(0.5)
+        yield f"127.0.0.1:{port}"
+    finally:
+        head.send_signal(signal.SIGINT)
+        try:
+            head.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            head.kill()
+        shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_a_cluster_started_by_ray_start_runs_the_batch(
+    ray_cluster: str, fleet: Path, serial_table: Path, tmp_path: Path
+) -> None:
+    """`--address` joins a running cluster: its workers replay the logs (absolute paths, readable
+    there), and the table equals the serial run's."""
+    serial = [r for r in table(serial_table) if not r["log"].endswith(".MF4")]
+    listing = tmp_path / "logs.txt"
+    listing.write_text("\n".join(sorted({r["log"] for r in serial})) + "\n")
+    out = tmp_path / "cluster.parquet"
+    masses = str(fleet / "masses.csv")
+    done = _cli_fleet_replay(
+        str(listing), "-o", str(out), "--address", ray_cluster, "--masses", masses
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert f"on the Ray cluster at {ray_cluster}, 2 CPUs;" in done.stdout  # its --num-cpus
+    key = lambda r: (r["log"], r["trip"] or 0)  # noqa: E731
+    assert sorted(table(out), key=key) == sorted(serial, key=key)
+
+
+def test_an_address_where_no_cluster_answers_is_refused_in_one_line(
+    fleet: Path, tmp_path: Path
+) -> None:
+    pytest.importorskip("ray")
+    address = f"127.0.0.1:{_free_port()}"  # nothing listens there
+    out = tmp_path / "t.parquet"
+    start = time.monotonic()
+    done = _cli_fleet_replay(str(fleet / REAL[0]), "-o", str(out), "--address", address)
+    assert done.returncode != 0
+    errors = [line for line in done.stderr.splitlines() if line.startswith("error:")]
+    assert errors == [
+        f"error: cannot reach the Ray cluster at {address}: Connection refused; expected a "
+        f"running Ray head there (`ray start --head --port {address.split(':')[1]}` on that host)"
+    ]
+    assert time.monotonic() - start < 60  # not Ray's own minutes of waiting for it
+    assert not out.exists()
 
 
 def test_truck_named_by_vin_when_no_address_claim(tmp_path: Path) -> None:

@@ -43,7 +43,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--workers", type=_workers, default=1, help="parallel tasks (1: in this process)"
     )
-    r.add_argument("--address", help="join the Ray cluster at ADDR (e.g. ray://head:10001)")
+    r.add_argument(
+        "--address",
+        help="join the Ray cluster at ADDR (host:port of `ray start --head`, e.g. head:6379)",
+    )
     r.add_argument("--masses", metavar="CSV", help="log,trip,truck,mass_kg,max_laden_mass_kg")
     r.add_argument(
         "--max-laden-kg",
@@ -159,9 +162,13 @@ def _do_replay(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     last_flush = start
     enabled = False if args.no_progress else None
+    where: list[str] = []  # where the tasks ran, in words
     try:
         with Progress(len(todo), "fleet replay", enabled=enabled) as bar:
-            for log, trips in run_batch(todo, job, args.workers, args.address, _task(args.reader)):
+            batch = run_batch(
+                todo, job, args.workers, args.address, _task(args.reader), where.append
+            )
+            for log, trips in batch:
                 new[log] = [complete_row(t, log, digests[log], masses, max_laden_kg) for t in trips]
                 bar.update(suffix=f"{sum(len(v) for v in new.values())} trips")
                 if time.perf_counter() - last_flush > FLUSH_S:
@@ -178,7 +185,8 @@ def _do_replay(args: argparse.Namespace) -> int:
     rate = f", {frames / wall_s:,.0f} frames/s" if wall_s > 0 and frames else ""
     print(
         f"replayed {len(todo)} logs ({skipped} skipped: already in the table) in {wall_s:.1f} s"
-        f"{rate}; wrote {args.output} and {csv_path(args.output)}"
+        f"{rate}{''.join(' ' + w for w in where[:1])}; wrote {args.output} and "
+        f"{csv_path(args.output)}"
     )
     if args.plots:
         from vlsd.fleet.report import plot_trucks

@@ -5,8 +5,9 @@ glob, or a list file (a file that reads as no log, each line naming a path, fold
 starts a comment).
 `run_batch` yields each log's rows as they come: serially in this process (`workers` 1 and no
 address: Ray is not even imported) or on Ray, local (`ray.init(num_cpus=workers)`, quiet, no
-dashboard) or joining the cluster at `address`. Each log is one task; a task that dies is a
-failed row, never the end of the batch.
+dashboard) or joining the cluster at `address` (`host:port` of a head started by `ray start
+--head`, probed first: Ray itself waits minutes for an address where nothing answers). Each log is
+one task; a task that dies is a failed row, never the end of the batch.
 `map_tasks` runs any function over a list the same way (serially, or one Ray task per item), its
 results in order: `vlsd train`'s simulated runs and a sweep's networks.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 import glob
 import gzip
 import logging
+import socket
 from collections.abc import Callable, Iterator, Sequence
 from functools import partial
 from pathlib import Path
@@ -29,6 +31,7 @@ Task = Callable[[str, FleetJob], list[dict[str, Any]]]
 INSTALL_HINT = "pip install 'vlsd[fleet]'"
 _GLOB_CHARS = frozenset("*?[")
 MAX_LIST_BYTES = 64 << 20  # a list of a million paths
+PROBE_TIMEOUT_S = 5.0  # a cluster's address answers within this, or is refused
 
 
 def _is_log_name(path: Path) -> bool:
@@ -120,13 +123,17 @@ def run_batch(
     workers: int = 1,
     address: str | None = None,
     task: Task = log_trips,
+    where: Callable[[str], None] | None = None,
 ) -> Iterator[tuple[str, list[dict[str, Any]]]]:
-    """(log, its rows) for every log, in the order they finish."""
+    """(log, its rows) for every log, in the order they finish; `where` is told in words where
+    the tasks run once that is known (e.g. "on the Ray cluster at ADDR, 16 CPUs")."""
     if workers < 1:
         raise UsageError(f"--workers: expected a number of workers >= 1, but got {workers}")
     if workers == 1 and address is None:
+        if where is not None:
+            where("in this process")
         return ((path, _guarded(task, path, job)) for path in paths)
-    return _on_ray(paths, job, workers, address, task)
+    return _on_ray(paths, job, workers, address, task, where)
 
 
 def import_ray() -> Any:
@@ -137,11 +144,35 @@ def import_ray() -> Any:
     return ray
 
 
+def probe(address: str, timeout_s: float = PROBE_TIMEOUT_S) -> None:
+    """Refuse in one line a cluster address (`host:port`, or `ray://host:port` for Ray Client)
+    where nothing accepts a connection within `timeout_s`; other forms (`auto`) are Ray's to
+    look up."""
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not (sep and host and port.isdigit()):
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        start = (
+            f"ray start --head --ray-client-server-port {port}` with ray[client]"
+            if address.startswith("ray://")
+            else f"ray start --head --port {port}`"
+        )
+        raise DataError(
+            f"cannot reach the Ray cluster at {address}: {why}; expected a running Ray head "
+            f"there (`{start} on that host)"
+        ) from None
+
+
 def start_ray(workers: int, address: str | None) -> bool:
     """Start (or join) Ray unless this process has already; True when started here."""
     ray = import_ray()
     if ray.is_initialized():
         return False
+    if address is not None:
+        probe(address)
     quiet: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False}
     try:
         if address is not None:
@@ -187,11 +218,20 @@ def map_tasks(
 
 
 def _on_ray(
-    paths: list[str], job: FleetJob, workers: int, address: str | None, task: Task
+    paths: list[str],
+    job: FleetJob,
+    workers: int,
+    address: str | None,
+    task: Task,
+    where: Callable[[str], None] | None,
 ) -> Iterator[tuple[str, list[dict[str, Any]]]]:
     ray = import_ray()
     started = start_ray(workers, address)
     try:
+        if where is not None:
+            cpus = int(ray.cluster_resources().get("CPU", 0))
+            ray_is = f"the Ray cluster at {address}" if address else "a local Ray"
+            where(f"on {ray_is}, {cpus} CPUs")
         remote = ray.remote(num_cpus=1, max_retries=0)(_guarded)
         job_ref = ray.put(job)
         pending = {remote.remote(task, path, job_ref): path for path in paths}
@@ -209,4 +249,13 @@ def _on_ray(
             ray.shutdown()
 
 
-__all__ = ["INSTALL_HINT", "Task", "import_ray", "inputs", "map_tasks", "run_batch", "start_ray"]
+__all__ = [
+    "INSTALL_HINT",
+    "Task",
+    "import_ray",
+    "inputs",
+    "map_tasks",
+    "probe",
+    "run_batch",
+    "start_ray",
+]
