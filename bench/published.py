@@ -56,6 +56,14 @@ RULES: Mapping[str, AggregateConfig] = {
     "fused, agreement from 6 % SE, 10 s": replace(
         DEFAULT, agreement_max_se_pct=6.0, fit=replace(DEFAULT.fit, min_seconds=10)
     ),
+    # a truck without VDC2: its wheel speed's fit published at a wider standard error (it never
+    # reaches the default 1 % on hills, where the grade it cannot measure is a disturbance)
+    "fused, wheel fit sure at 2 %": replace(
+        DEFAULT, fit=replace(DEFAULT.fit, wheel_max_se_pct=2.0)
+    ),
+    "fused, wheel fit sure at 3 %": replace(
+        DEFAULT, fit=replace(DEFAULT.fit, wheel_max_se_pct=3.0)
+    ),
     "network": replace(DEFAULT, published_from="network"),
     "network, no grade rule (the paper's)": AggregateConfig(
         published_from="network", activation=ActivationRule(max_grade_pct=math.inf)
@@ -63,14 +71,16 @@ RULES: Mapping[str, AggregateConfig] = {
 }
 
 
-def one_cycle(args: tuple[str, float, str, int, bool]) -> tuple[str, float, dict[str, Any]]:
-    model_path, mass, condition, seed, vdc2 = args
+def one_cycle(
+    args: tuple[str, float, str, int, bool, tuple[str, ...]],
+) -> tuple[str, float, dict[str, Any]]:
+    model_path, mass, condition, seed, vdc2, names = args
     model = load_model(model_path)
     road_seed = seed + ROAD_SEED_OFFSET
     road, wind = Condition(condition).specs(road_seed)
     spec = road_and_wind_spec(mass, seed, road, wind, road_seed, sensors=SensorConfig(vdc2=vdc2))
     config = PipelineConfig.for_model(model.metadata)
-    sessions = {name: Session(model, config, rule) for name, rule in RULES.items()}
+    sessions = {name: Session(model, config, RULES[name]) for name in names}
     watch = PublishedWatch(mass, sessions, spec.start_s)
     for frame in CycleRun(spec).frames():
         watch.feed(to_message(frame))
@@ -78,9 +88,11 @@ def one_cycle(args: tuple[str, float, str, int, bool]) -> tuple[str, float, dict
     return condition, mass, {n: [r.worst_pct, r.first_gated_s, r.final_kg] for n, r in runs.items()}
 
 
-def summary(results: list[tuple[str, float, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+def summary(
+    results: list[tuple[str, float, dict[str, Any]]], names: list[str]
+) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
-    for name in RULES:
+    for name in names:
         per: dict[str, Any] = {}
         for condition, _mass, runs in results:
             worst, first, _final = runs[name]
@@ -104,19 +116,27 @@ def main() -> None:
     ap.add_argument(
         "--no-vdc2", action="store_true", help="a truck without VDC2: the fit on wheel speed only"
     )
+    ap.add_argument(
+        "--rule",
+        action="append",
+        choices=list(RULES),
+        metavar="NAME",
+        help="only this rule (repeatable; default: every rule of RULES)",
+    )
     ap.add_argument("-o", "--output", default="published-rules.json")
     args = ap.parse_args()
+    names = args.rule or list(RULES)
     masses = [float(m) for m in args.masses.split(",")]
     conditions = args.conditions.split(",")
     jobs = [
-        (args.model, m, c, args.seed * 1000 + k, not args.no_vdc2)
+        (args.model, m, c, args.seed * 1000 + k, not args.no_vdc2, tuple(names))
         for c in conditions
         for k, m in enumerate(masses)
     ]
     t0 = time.time()
     with Pool(args.workers) as pool:
         results = list(pool.imap_unordered(one_cycle, jobs))
-    table = summary(results)
+    table = summary(results, names)
     print(f"{len(jobs)} cycles in {time.time() - t0:.0f} s; worst |error| % (latest first, s)")
     print("| rule | " + " | ".join(conditions) + " |")
     print("|---" * (len(conditions) + 1) + "|")

@@ -14,11 +14,12 @@ arithmetic, is the cost) the layers run as one fused recurrence of 9 numpy calls
   T + K - 1 steps of one small matrix product instead of K * T;
 - each step's product reads [h_{k-1}; x_k; 1] from one buffer, so inputs and biases come in with
   the recurrent term (no separate add), and h_k is written straight into the next slot;
-- the sigmoids as 1 / (1 + exp(-z)), with the i, f, o rows negated once at load time: on a CPU
-  without AVX-512, numpy's float64 exp is vectorised and its tanh is not (this 2-core AMD EPYC:
-  26 us for exp of 4,096 values, 64-95 us for tanh), so tanh is kept for the g gate and the cell
-  only (batches of 16-256 windows 1.25-1.3 times faster than with one tanh over all four gates;
-  one window alone, bound by the calls, as fast as before: bench/inference.py);
+- all four gates from one exp: the sigmoids as 1 / (1 + exp(-z)), with the i, f, o rows negated
+  once at load time, and the g gate as tanh(z) = 2 / (1 + exp(-2 z)) - 1, its rows scaled by -2:
+  on a CPU without AVX-512, numpy's float64 exp is vectorised and its tanh is not (this 2-core
+  AMD EPYC: 26 us for exp of 4,096 values, 64-95 us for tanh). The cell's own tanh stays tanh
+  (over 32 x 64 values the exp form, five calls, took 18 us against tanh's 40; over one window
+  7 against 1). bench/inference.py has the figures;
 - the state sits next to the gates ([c | g | f | i | o], feature-major) so f*c and i*g are one
   multiply of two adjacent blocks;
 - the input min-max scaling and the target de-scaling are folded into the weights.
@@ -162,7 +163,8 @@ class LstmModel:
                 src = slice(torch_block * hidden, (torch_block + 1) * hidden)
                 first = block_of[gate] * s + offsets[layer]
                 dst = slice(first, first + hidden)
-                scale = 1.0 if gate == "g" else -1.0  # the sigmoids read exp(-z)
+                # the sigmoids read exp(-z); g = tanh(z) = 2 sigmoid(2 z) - 1 reads exp(-2 z)
+                scale = -2.0 if gate == "g" else -1.0
                 fused[dst, own] = scale * w_hh[src]
                 fused[dst, -1] = scale * b[src]
                 if layer > 0:
@@ -201,20 +203,22 @@ class LstmModel:
         z = np.zeros((5 * s, n))  # [c | g | f | i | o]
         prod = np.empty((2 * s, n))
         tanh_c = np.empty((s, n))
-        c, gates, g, sig = z[:s], z[s:], z[s : 2 * s], z[2 * s :]
+        c, gates, g = z[:s], z[s:], z[s : 2 * s]
         c_g, f_i, o = z[: 2 * s], z[2 * s : 4 * s], z[4 * s :]
         fc, ig = prod[:s], prod[s:]
-        one = np.ones((3 * s, n))  # an array, not a Python float: cheaper per call
+        one = np.ones((4 * s, n))  # arrays, not Python floats: cheaper per call
+        numerator = one.copy()
+        numerator[:s] = 2.0  # [2 | 1 | 1 | 1]: g = 2 sigmoid(2 z) - 1, then f, i, o
         fused = self._fused
         dot, tanh, exp, multiply, add = np.dot, np.tanh, np.exp, np.multiply, np.add  # local:
-        divide = np.divide  # each is looked up ~900 times a call
+        divide, subtract = np.divide, np.subtract  # each is looked up ~900 times a call
         with np.errstate(over="ignore"):  # exp(-z) -> inf below z = -709: its sigmoid is 0
             for k, (read, h) in enumerate(zip(reads[:-1], reads[1:, :s], strict=True)):
                 dot(fused, read, out=gates)
-                tanh(g, out=g)
-                exp(sig, out=sig)
-                add(sig, one, out=sig)
-                divide(one, sig, out=sig)  # f, i, o are sigmoids now
+                exp(gates, out=gates)
+                add(gates, one, out=gates)
+                divide(numerator, gates, out=gates)  # [2 sigmoid(2 z_g) | f | i | o]
+                subtract(g, one[:s], out=g)  # g = tanh(z_g)
                 multiply(c_g, f_i, out=prod)  # [c * f | g * i]
                 add(fc, ig, out=c)
                 tanh(c, out=tanh_c)
