@@ -3,6 +3,7 @@ wind conditions: how the defaults of `vlsd.aggregate.AggregateConfig` (published
 fit's thresholds, the grade rule) were chosen, on seeds the evaluation does not use.
 
     .venv/bin/python bench/published.py --seed 12 --masses 6800,8400,10000 -o /tmp/published.json
+        [--truck PROFILE] [--no-vdc2] [--rule NAME ...]
 
 prints, per rule and condition, the worst |error| % after the first published value over the
 masses and (in brackets) the latest first estimate in seconds of gated driving; "none k" when k
@@ -25,12 +26,13 @@ from vlsd.aggregate import ActivationRule, AggregateConfig
 from vlsd.dataset import road_and_wind_spec
 from vlsd.evaluate import CONDITIONS, ROAD_SEED_OFFSET, Condition, PublishedWatch
 from vlsd.model import load_model
-from vlsd.models import shipped
+from vlsd.models import default_for
 from vlsd.pipeline import PipelineConfig
 from vlsd.session import Session
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
 from vlsd.sim.scenario import CycleRun
+from vlsd.truck.profile import DEFAULT_PROFILE, load_profile
 
 DEFAULT = AggregateConfig()
 RULES: Mapping[str, AggregateConfig] = {
@@ -72,15 +74,19 @@ RULES: Mapping[str, AggregateConfig] = {
 
 
 def one_cycle(
-    args: tuple[str, float, str, int, bool, tuple[str, ...]],
+    args: tuple[str, float, str, int, bool, tuple[str, ...], str],
 ) -> tuple[str, float, dict[str, Any]]:
-    model_path, mass, condition, seed, vdc2, names = args
+    model_path, mass, condition, seed, vdc2, names, profile = args
+    truck = load_profile(profile)
     model = load_model(model_path)
     road_seed = seed + ROAD_SEED_OFFSET
     road, wind = Condition(condition).specs(road_seed)
-    spec = road_and_wind_spec(mass, seed, road, wind, road_seed, sensors=SensorConfig(vdc2=vdc2))
+    sensors = SensorConfig(vdc2=vdc2, gearbox=truck.gearbox)
+    spec = road_and_wind_spec(
+        mass, seed, road, wind, road_seed, sensors=sensors, params=truck.params
+    )
     config = PipelineConfig.for_model(model.metadata)
-    sessions = {name: Session(model, config, RULES[name]) for name in names}
+    sessions = {name: Session(model, config, RULES[name], truck=truck.params) for name in names}
     watch = PublishedWatch(mass, sessions, spec.start_s)
     for frame in CycleRun(spec).frames():
         watch.feed(to_message(frame))
@@ -108,7 +114,8 @@ def summary(
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", default=str(shipped()))
+    ap.add_argument("--model", default=None, help="default: the shipped N4 of the profile")
+    ap.add_argument("--truck", default=DEFAULT_PROFILE, help="truck profile (name or file)")
     ap.add_argument("--conditions", default=",".join(CONDITIONS))
     ap.add_argument("--masses", default="6800,8400,10000")
     ap.add_argument("--seed", type=int, default=12, help="cycle k's seed: seed * 1000 + k")
@@ -126,10 +133,12 @@ def main() -> None:
     ap.add_argument("-o", "--output", default="published-rules.json")
     args = ap.parse_args()
     names = args.rule or list(RULES)
+    if args.model is None:
+        args.model = str(default_for(load_profile(args.truck).name))
     masses = [float(m) for m in args.masses.split(",")]
     conditions = args.conditions.split(",")
     jobs = [
-        (args.model, m, c, args.seed * 1000 + k, not args.no_vdc2, tuple(names))
+        (args.model, m, c, args.seed * 1000 + k, not args.no_vdc2, tuple(names), args.truck)
         for c in conditions
         for k, m in enumerate(masses)
     ]
