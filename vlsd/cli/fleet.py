@@ -185,8 +185,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     rate = f", {frames / wall_s:,.0f} frames/s" if wall_s > 0 and frames else ""
     print(
         f"replayed {len(todo)} logs ({skipped} skipped: already in the table) in {wall_s:.1f} s"
-        f"{rate}{''.join(' ' + w for w in where[:1])}; wrote {args.output} and "
-        f"{csv_path(args.output)}"
+        f"{rate}{' ' + where[0] if where else ''}; wrote {args.output} and {csv_path(args.output)}"
     )
     if args.plots:
         from vlsd.fleet.report import plot_trucks
