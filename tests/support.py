@@ -46,16 +46,25 @@ def write_tiny_model(
     `normalisation=TOP_GEAR_NORMALISATION`); the normalisation is `WIDE_NORMALISATION` otherwise.
     """
     hidden_sizes = list(hidden)
+    config = config or PipelineConfig()
+    n = len(config.features)
     rng = np.random.default_rng(0)
     weights = {
         name: rng.uniform(-0.3, 0.3, shape).astype(np.float32)
-        for name, shape in weight_shapes(len(FEATURES), hidden_sizes).items()
+        for name, shape in weight_shapes(n, hidden_sizes).items()
     }
+    normalisation = WIDE_NORMALISATION
+    if n > len(FEATURES):  # the grade input, within +-1 m/s^2
+        normalisation = {
+            **normalisation,
+            "feature_min": [*normalisation["feature_min"], -1.0],
+            "feature_max": [*normalisation["feature_max"], 1.0],
+        }
     metadata = {
-        "architecture": {"kind": "lstm", "n_features": len(FEATURES), "hidden_sizes": hidden_sizes},
-        "feature_units": ["m/s", "m/s^2", "rpm", "N*m", "%"],
-        "normalisation": WIDE_NORMALISATION,
-        **(config or PipelineConfig()).spec(),
+        "architecture": {"kind": "lstm", "n_features": n, "hidden_sizes": hidden_sizes},
+        "feature_units": ["m/s", "m/s^2", "rpm", "N*m", "%", "m/s^2"][:n],
+        "normalisation": normalisation,
+        **config.spec(),
         **metadata_overrides,
     }
     save_model(str(path), weights, metadata)

@@ -267,8 +267,9 @@ def test_decode_equals_the_codec_on_random_payloads() -> None:
         {"flag_only": ("braking",), "gap_s": 0.5},
         {"gear_rpm_per_mps": RATIOS},  # the gate's gear check on the engine speed
         {"gear_rpm_per_mps": tuple(1.3 * k for k in RATIOS)},  # ...which fails every sample
+        {"grade_input": True, "grade_min_distance_m": 100.0},  # the offset at every tick
     ],
-    ids=["default", "vdc2-auto", "accs-sources", "flag-gap", "ratios", "ratios-off"],
+    ids=["default", "vdc2-auto", "accs-sources", "flag-gap", "ratios", "ratios-off", "grade"],
 )
 def test_windows_and_counts_equal_the_streaming_pipeline(
     logs: dict[str, Path], name: str, overrides: dict[str, object]
@@ -280,6 +281,8 @@ def test_windows_and_counts_equal_the_streaming_pipeline(
     assert bulk.stats() == stream.stats()
     if name != "troubled" and not overrides:
         assert want, "a drive that gives no window tests little"
+    if name != "troubled" and "grade_input" in overrides:  # a grade input, and a known offset
+        assert want and all(np.isfinite(w.x[:, -1]).all() for w in want[-3:])
 
 
 def test_troubled_log_takes_every_branch(logs: dict[str, Path]) -> None:

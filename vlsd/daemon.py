@@ -35,7 +35,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
 from typing import Any, TextIO
@@ -52,6 +52,7 @@ from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import PGN_ADDRESS_CLAIMED, PGN_DM1, PGN_REQUEST, PGN_TP_CM, PGN_TP_DT
 from vlsd.j1939.node import Node, NodeConfig, Tx
 from vlsd.model import load_model
+from vlsd.pipeline.config import wants_grade
 from vlsd.pipeline.core import groups_read
 from vlsd.publish import (
     PGN_CVW,
@@ -241,7 +242,8 @@ class Daemon:
                     )
         path = cfg.model_path()
         model = load_model(str(path))
-        pipeline_config = cfg.pipeline_config()
+        # a model that reads the grade gets it (vlsd.pipeline.grade)
+        pipeline_config = replace(cfg.pipeline_config(), grade_input=wants_grade(model.metadata))
         check_model_profile(model.metadata, self.truck, f"model {path}")
         _check_truck_settings(cfg, model.metadata.get("gate"), path.name)
         calibration = None

@@ -21,11 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from vlsd.pipeline import Pipeline, PipelineConfig, Window
+from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig, Window
+from vlsd.pipeline.grade import grade_column
 from vlsd.progress import Progress
 from vlsd.sim.drivers import GRID_INITIAL_SPEEDS_KMH, Manoeuvre, training_grid
 from vlsd.sim.ecu import SensorConfig
-from vlsd.sim.scenario import Run, RunSpec
+from vlsd.sim.scenario import RunSpec
 from vlsd.sim.traffic import Frame
 from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
@@ -69,6 +70,11 @@ class DatasetSpec:
     # The gears the manoeuvres are driven in (a profile's `gated_gears`): each run in one of
     # them, drawn from the seed (training and validation runs alike); empty: the top gear
     gears: tuple[int, ...] = ()
+    # With a grade input (PipelineConfig.grade_input): the windows' grade is taken less the
+    # simulated accelerometer's own offset and an error of this sigma per run, drawn from its
+    # seed (a manoeuvre is too short for the trip-long estimate, vlsd.pipeline.grade, which on
+    # 9 simulated WLTC cycles ended within -0.0064 .. +0.0029 m/s^2 of the truth)
+    grade_offset_error_mps2: float = 0.003
 
     def __post_init__(self) -> None:
         if self.conditions not in CONDITIONS:
@@ -203,16 +209,33 @@ def road_and_wind_spec(
 
 def _one_run(
     args: tuple[
-        float, int, Manoeuvre, float, SensorConfig, PipelineConfig, str, str, TruckParams, int
+        float,
+        int,
+        Manoeuvre,
+        float,
+        SensorConfig,
+        PipelineConfig,
+        str,
+        str,
+        TruckParams,
+        int,
+        float,
     ],
 ) -> tuple[list[np.ndarray], dict[str, int]]:
-    mass, seed, manoeuvre, lead_in_s, sensors, config, road, wind, params, gear = args
+    mass, seed, manoeuvre, lead_in_s, sensors, config, road, wind, params, gear, offset_error = args
     from vlsd.sim.scenario import ManoeuvreRun
 
     spec = road_and_wind_spec(mass, seed, road, wind, sensors=sensors, params=params)
-    run: Run = ManoeuvreRun(spec, manoeuvre, lead_in_s=lead_in_s, gear=gear)
+    run = ManoeuvreRun(spec, manoeuvre, lead_in_s=lead_in_s, gear=gear)
     windows, pipeline = windows_of(run.frames(), config)
-    return [w.x for w in windows], dict(pipeline.stats().rejections)
+    xs = [w.x for w in windows]
+    if config.grade_input:
+        error = random.Random(f"offset:{seed}").gauss(0.0, offset_error)
+        offset = run.ecus.accel_bias + error
+        n = len(FEATURES)
+        xs = [grade_column(w.x[:, :n], w.aux, offset) for w in windows]
+        xs = [x for x in xs if np.isfinite(x).all()]
+    return xs, dict(pipeline.stats().rejections)
 
 
 def cache_dir() -> Path:
@@ -242,9 +265,9 @@ def build(
     jobs = []
     for k, (mass, seed, m, lead, _v) in enumerate(runs):
         road, wind = spec.run_conditions(k)
-        jobs.append(
-            (mass, seed, m, lead, spec.sensors, config, road, wind, spec.params, spec.gear(k))
-        )
+        error = spec.grade_offset_error_mps2
+        run = (mass, seed, m, lead, spec.sensors, config, road, wind, spec.params, spec.gear(k))
+        jobs.append((*run, error))
     xs: list[np.ndarray] = []
     ys: list[float] = []
     run_ids: list[int] = []
@@ -261,7 +284,7 @@ def build(
                 _collect(results, runs, xs, ys, run_ids, val, rejections, bar)
         else:
             _collect(map(_one_run, jobs), runs, xs, ys, run_ids, val, rejections, bar)
-    n_feat = len(config.spec()["features"])
+    n_feat = len(config.features)
     ds = Dataset(
         # float32 as stored in the cache, so a fresh build and a cached one are the same
         x=np.stack(xs).astype(np.float32).astype(np.float64)

@@ -484,7 +484,8 @@ def evaluate_conditions(
         configs[key] = cfg
     if rls:
         first = next(iter(configs.values()))
-        configs[ACCEL_KEY] = PipelineConfig(**{**first.to_dict(), "accel_source": "vdc2"})
+        settings = {**first.to_dict(), "accel_source": "vdc2", "grade_input": False}
+        configs[ACCEL_KEY] = PipelineConfig(**settings)
     per_condition: dict[str, Any] = {}
     for cond in conditions:
         publishing = {n: models[n] for n in (models if published is None else published)}

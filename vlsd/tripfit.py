@@ -324,7 +324,7 @@ class TripFit:
         if k is None:  # a gear too heavy in its rotating parts for the fit
             return
         force = sum(k.net_force_n(speed_col, rpm_col, rows[:, _TORQUE]).tolist()) / n
-        wheel_col, sensed_col = aux.T.tolist()
+        wheel_col, sensed_col = aux[:, 0].tolist(), aux[:, 1].tolist()
         wheel, sensed = sum(wheel_col) / n, sum(sensed_col) / n
         y = force - k.m_rot * wheel
         if not (math.isfinite(wheel) and math.isfinite(y)):

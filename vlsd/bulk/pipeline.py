@@ -41,7 +41,14 @@ from vlsd.pipeline.core import (
     PipelineStats,
 )
 from vlsd.pipeline.gate import DRIVELINE, MIN_RATIO_SPEED_MPS, REQUIRED
-from vlsd.pipeline.signals import MAX_ACCEL_MISMATCH_MPS2, NO_SOURCE, SENSED_ACCEL, Signal
+from vlsd.pipeline.signals import (
+    MAX_ACCEL_MISMATCH_MPS2,
+    NO_SOURCE,
+    SENSED_ACCEL,
+    SENSED_MEAN,
+    MeanSignal,
+    Signal,
+)
 from vlsd.pipeline.windows import Window
 
 CHUNK = 1 << 16  # frames looked at per step while searching for backward jumps
@@ -148,11 +155,43 @@ def _vectorised(h: History, o: _Offers) -> None:
     h.t_missing = np.where(last_missing >= seg_start, o.t[lm], NEG_INF)
     h.sa = np.where(in_seg, only, NO_SOURCE)
     s = h.signal
+    if isinstance(s, MeanSignal):  # its value: the mean over its span at each valid one
+        h.value = np.where(last_valid >= 0, _span_means(o, valid, s.span_s)[lv], 0.0)
     s.valid_from.update(senders.tolist())
     s.missing_from.update(_senders(o.sa[~valid]).tolist())
     if valid.any():
         s.peak = max(s.peak, float(o.v[valid].max()))
         h.first_valid = int(o.idx[valid][0])
+
+
+def _ordered(o: _Offers) -> bool:
+    """Whether the valid values' times never go back within a segment (what `_span_means`
+    needs; a log's reordered frames take the pipeline's own loop)."""
+    valid = ~np.isnan(o.v)
+    t, seg = o.t[valid], o.seg[valid]
+    return bool(np.all((np.diff(t) >= 0) | (np.diff(seg) != 0)))
+
+
+def _span_means(o: _Offers, valid: np.ndarray, span_s: float) -> np.ndarray:
+    """`MeanSignal`'s value after each valid offer (one sender, times in order within each
+    segment): the mean of the valid values in (t - span_s, t] of its segment, summed in the
+    same order as the deque's (adding 0.0 changes no sum), so equal to the streaming one."""
+    out = np.zeros(len(o.v))
+    pos = np.flatnonzero(valid)
+    if not len(pos):
+        return out
+    t, v, seg = o.t[pos], o.v[pos], o.seg[pos]
+    q = np.arange(len(pos))
+    start = np.empty(len(pos), np.int64)
+    bounds = np.flatnonzero(np.diff(seg)) + 1  # times go back only between segments
+    for a, b in zip([0, *bounds.tolist()], [*bounds.tolist(), len(pos)], strict=True):
+        start[a:b] = a + np.searchsorted(t[a:b], t[a:b] - span_s, side="right")
+    total = np.zeros(len(pos))
+    for m in range(int((q - start).max()) + 1):
+        k = start + m
+        total = total + np.where(k <= q, v[np.minimum(k, q)], 0.0)
+    out[pos] = total / (q - start + 1)
+    return out
 
 
 def time_breaks(
@@ -446,6 +485,12 @@ class BulkPipeline:
         ]
         self._clean: list[bool] = clean.tolist()
         self._engine_sa: list[int] = engine_sa.tolist()
+        if p._offset is not None:  # Pipeline._sample: the offset's tick, every tick
+            moving = np.where(fresh["speed_mps"], speed, math.nan).tolist()
+            slope = np.where(fresh["accel_mps2"], a_wheel, math.nan)  # Signals.accelerations
+            mean = np.where(fresh[SENSED_MEAN], value[SENSED_MEAN], math.nan)
+            self._offset_in = list(zip(moving, slope.tolist(), mean.tolist(), strict=True))
+            columns.append(mean)  # Pipeline._row: the grade's accelerometer
         self._samples = list(zip(*(c.tolist() for c in columns), strict=True))
         self._verdicts: dict[tuple[int, bool], list[str]] = {}
 
@@ -500,7 +545,9 @@ class BulkPipeline:
         for name, o in offered.items():
             if name == "speed_mps":
                 self._speed_loop(o, seq_refused)
-            elif len(_senders(o.sa[~np.isnan(o.v)])) <= 1:
+            elif len(_senders(o.sa[~np.isnan(o.v)])) <= 1 and (
+                not isinstance(signals.by_name[name], MeanSignal) or _ordered(o)
+            ):
                 h = History(signals.by_name[name])
                 _vectorised(h, o)
                 self.histories.append(h)
@@ -585,13 +632,16 @@ class BulkPipeline:
             engine_rpm = p._signals.by_name["engine_speed_rpm"]
             flag_only = self.config.flag_only
             loaded = False
+            offset = p._offset
             for n, tick in enumerate(ticks, first):
                 engine_rpm.sa = self._engine_sa[n]
                 ref = p.reference_torque()
+                if offset is not None:
+                    offset.tick(tick, *self._offset_in[n])
                 row = None  # the sample as `_sample` has it
                 if ref is not None:
-                    speed, accel, rpm, torque_pct, pedal, a_wheel, sensed = self._samples[n]
-                    row = (speed, accel, rpm, torque_pct / 100.0 * ref, pedal, a_wheel, sensed)
+                    speed, accel, rpm, torque_pct, pedal, *aux = self._samples[n]
+                    row = (speed, accel, rpm, torque_pct / 100.0 * ref, pedal, *aux)
                 if row is not None and self._clean[n]:  # passed
                     window = p._accept(tick, row, "")
                 else:

@@ -59,6 +59,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "grade, hills and wind (vlsd.dataset.DatasetSpec.run_conditions); roads: random "
         "grades and hills in still air",
     )
+    p.add_argument(
+        "--grade-input",
+        action="store_true",
+        help="a sixth input: the grade the accelerometer (VDC2) senses, less its offset "
+        "(vlsd.pipeline.grade); for --conditions roads or random",
+    )
     p.add_argument("--workers", type=int, default=None, help="simulation processes")
     p.add_argument("--no-progress", action="store_true")
     add_sweep_options(p)
@@ -254,7 +260,7 @@ def _do_train(args: argparse.Namespace) -> int:
             "training needs torch: expected `pip install -e '.[train]'` (torch==2.13.0)"
         ) from None
     from vlsd.dataset import DatasetSpec, build, range_masses
-    from vlsd.pipeline import FEATURES, PipelineConfig
+    from vlsd.pipeline import PipelineConfig
     from vlsd.sim.ecu import SensorConfig
     from vlsd.train.loop import train
     from vlsd.truck.profile import DEFAULT_PROFILE, METADATA_KEY, load_profile
@@ -270,8 +276,16 @@ def _do_train(args: argparse.Namespace) -> int:
     if not args.output.endswith(".npz"):
         raise UsageError(f"--output: expected a .npz model file, but got {args.output}")
     check_writable(args.output)
+    if args.grade_input and args.accel_source != "wheel":
+        raise UsageError(
+            "--grade-input: expected --accel-source wheel (the grade is the accelerometer "
+            f"less the wheel speed's slope), but got {args.accel_source}"
+        )
     config = PipelineConfig(
-        accel_source=args.accel_source, top_gear=params.top_gear, gears=truck.gated_gears
+        accel_source=args.accel_source,
+        top_gear=params.top_gear,
+        gears=truck.gated_gears,
+        grade_input=args.grade_input,
     )
     spec = DatasetSpec(
         range_t=range_t,
@@ -291,7 +305,7 @@ def _do_train(args: argparse.Namespace) -> int:
     masses = range_masses(range_t, curb_kg=params.curb_mass_kg)
     metadata = {
         **config.spec(),
-        "feature_units": [f.rsplit("_", 1)[-1] for f in FEATURES],
+        "feature_units": [f.rsplit("_", 1)[-1] for f in config.features],
         "mass_range_kg": [masses[0], masses[-1]],
         METADATA_KEY: truck.metadata(),
         "truck": {
@@ -308,6 +322,7 @@ def _do_train(args: argparse.Namespace) -> int:
             "stride": args.stride,
             "seed": args.seed,
             "conditions": args.conditions,
+            "grade_offset_error_mps2": spec.grade_offset_error_mps2 if args.grade_input else None,
             "windows_train": len(xt),
             "windows_val": len(xv),
         },  # fmt: skip

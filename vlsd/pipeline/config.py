@@ -6,6 +6,8 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from vlsd.pipeline.grade import GRADE_FEATURE, MIN_DISTANCE_M
+
 # The network's inputs, in order, with their units in the names.
 FEATURES = ("speed_mps", "accel_mps2", "engine_speed_rpm", "engine_torque_nm", "pedal_pct")
 
@@ -21,6 +23,7 @@ DEFAULT_STALENESS_S = {
     "speed_mps": 0.35,  # CCVS1, 100 ms
     "accel_mps2": 0.15,  # VDC2 10 ms / ACCS 20 ms; derived: from CCVS1
     "sensed_accel_mps2": 0.15,  # VDC2, 10 ms (the trip fit's accelerometer)
+    "sensed_mean_mps2": 0.15,  # the same, averaged over a sample period (the grade input)
     "engine_speed_rpm": 0.15,  # EEC1, 10-20 ms
     "actual_torque_pct": 0.15,  # EEC1
     "pedal_pct": 0.25,  # EEC2, 50 ms
@@ -43,6 +46,12 @@ def gear_rpm_per_mps(
 ) -> tuple[float, ...]:
     """Engine rpm per m/s of wheel speed in each gear: gear ratio x axle ratio / (2 pi r) x 60."""
     return tuple(g * axle_ratio * 60.0 / (2.0 * math.pi * wheel_radius_m) for g in gear_ratios)
+
+
+def wants_grade(metadata: dict[str, Any]) -> bool:
+    """Whether a model file's inputs include the grade (`PipelineConfig.grade_input`)."""
+    features = metadata.get("features")
+    return isinstance(features, list) and GRADE_FEATURE in features
 
 
 @dataclass(frozen=True)
@@ -70,6 +79,10 @@ class PipelineConfig:
     # Gate reasons that only flag a window instead of ending it. Evaluation uses this to judge the
     # network on the paper's T4-T6 (braking, below 60 km/h) as the paper does; never the daemon.
     flag_only: tuple[str, ...] = ()
+    # A sixth input after FEATURES: the grade the accelerometer senses (vlsd.pipeline.grade),
+    # for a network trained on roads with it; needs the wheel speed's acceleration and VDC2.
+    grade_input: bool = False
+    grade_min_distance_m: float = MIN_DISTANCE_M  # driven before the offset counts as known
 
     def __post_init__(self) -> None:
         if self.accel_source not in ACCEL_SOURCES:
@@ -103,6 +116,11 @@ class PipelineConfig:
             raise ValueError(
                 f"Expected flag_only reasons among {sorted(flaggable)}, but got {self.flag_only}."
             )
+        if self.grade_input and self.accel_source != "wheel":
+            raise ValueError(
+                "Expected accel_source wheel with grade_input (the grade is the accelerometer "
+                f"less the wheel speed's slope), but got {self.accel_source!r}."
+            )
         if not self.min_speed_kmh < self.max_speed_kmh:
             raise ValueError(
                 f"Expected min_speed_kmh < max_speed_kmh, but got {self.min_speed_kmh} and "
@@ -135,10 +153,15 @@ class PipelineConfig:
             settings["gears"] = list(self.gated_gears)
         return settings
 
+    @property
+    def features(self) -> tuple[str, ...]:
+        """The columns of a window's `x`: FEATURES, and the grade where `grade_input`."""
+        return (*FEATURES, GRADE_FEATURE) if self.grade_input else FEATURES
+
     def spec(self) -> dict[str, Any]:
         """What a model file must agree with to be fed by this pipeline."""
         return {
-            "features": list(FEATURES),
+            "features": list(self.features),
             "sample_rate_hz": self.sample_rate_hz,
             "window_len": self.window_len,
             "gate": self.gate_settings(),
@@ -160,6 +183,7 @@ class PipelineConfig:
             "gears": tuple(int(g) for g in gate.get("gears", ())),
             "min_speed_kmh": gate.get("min_speed_kmh", 60.0),
             "max_speed_kmh": gate.get("max_speed_kmh", 95.0),
+            "grade_input": wants_grade(metadata),
         }
         settings.update(overrides)
         return cls(**settings)

@@ -15,10 +15,12 @@ from vlsd.j1939.ids import PGN_TP_CM, PGN_TP_DT, is_pdu1
 from vlsd.j1939.tp import BamReassembler
 from vlsd.pipeline.config import FEATURES, PipelineConfig
 from vlsd.pipeline.gate import REASONS, REQUIRED, Gate
+from vlsd.pipeline.grade import AccelOffset, grade_column
 from vlsd.pipeline.signals import (
     ACCEL_GROUPS,
     SENSED_ACCEL,
     SENSED_GROUP,
+    SENSED_MEAN,
     SOURCE_GROUPS,
     TRACKED,
     SignalReport,
@@ -54,6 +56,10 @@ class Pipeline:
         by_group: dict[str, list[tuple[str, str]]] = {}  # group -> [(codec feature, signal)]
         for (group, feature), name in tracked.items():
             by_group.setdefault(group, []).append((feature, name))
+        names = [*tracked.values(), "accel_mps2"]
+        if cfg.grade_input:  # the accelerometer once more, averaged (vlsd.pipeline.grade)
+            by_group[SENSED_GROUP].append(("accel_mps2", SENSED_MEAN))
+            names.append(SENSED_MEAN)
         # pgn -> (group cut down to the fields read, so a frame decodes only those; its
         # configured source or None; [(codec feature, signal name)])
         self._routes: dict[int, tuple[Group, int | None, list[tuple[str, str]]]] = {}
@@ -66,14 +72,17 @@ class Pipeline:
         self._counters: Counter[str] = Counter()  # per-frame trouble and events
         groups = {name: group for (group, _), name in tracked.items()}
         groups.setdefault("accel_mps2", "CCVS1")
+        groups[SENSED_MEAN] = SENSED_GROUP
         span = cfg.derived_accel_span_s if cfg.accel_source == "wheel" else None
+        self._dt = 1.0 / cfg.sample_rate_hz
         self._signals = Signals(
-            (*dict.fromkeys((*tracked.values(), "accel_mps2")),),
+            tuple(dict.fromkeys(names)),
             cfg.staleness_s,
             cfg.sources,
             groups,
             span,
             self._counters,
+            sensed_mean_s=self._dt,  # the accelerometer: the mean of a sample period's frames
         )
         self._gate = Gate(cfg, self._signals)
         self._tp = BamReassembler()
@@ -82,10 +91,13 @@ class Pipeline:
         self._accepted = 0
         self._windows = 0
         self._last_t_s: float | None = None
-        self._dt = 1.0 / cfg.sample_rate_hz
         self._grid = Grid(self._dt)
         self._buffer = WindowBuffer(cfg.window_len, cfg.hop_len, self._dt, len(FEATURES))
         self._fit_rows: list[FitSample] | None = None
+        # the accelerometer's offset, for the grade input (kept through resets: the sensor's)
+        lag = cfg.derived_accel_span_s / 2  # the slope's lag (DerivedAccel)
+        offset = AccelOffset(self._dt, lag, cfg.grade_min_distance_m)
+        self._offset = offset if cfg.grade_input else None
 
     def keep_fit_samples(self) -> list[FitSample]:
         """From now on, every sample for the trip fit goes into the list returned, as (time,
@@ -161,6 +173,11 @@ class Pipeline:
 
     def _sample(self, t: float) -> Window | None:
         ref = self.reference_torque()
+        if self._offset is not None:
+            signals = self._signals
+            speed = signals.fresh_value("speed_mps", t)
+            a_wheel = signals.accelerations(t)[0]
+            self._offset.tick(t, speed, a_wheel, signals.fresh_value(SENSED_MEAN, t))
         return self._judged(t, self._gate.check(t, ref is not None), ref)
 
     def _judged(
@@ -190,9 +207,10 @@ class Pipeline:
         return self._accept(t, row or self._row(t, ref), flag)
 
     def _row(self, t: float, ref: float) -> tuple[float, ...]:
-        """The sample at t from the signals held (FEATURES then AUX order)."""
+        """The sample at t from the signals held (FEATURES then AUX order, and the averaged
+        accelerometer where the grade is an input)."""
         sig = self._signals.by_name
-        return (
+        row = (
             sig["speed_mps"].value,
             sig["accel_mps2"].value,
             sig["engine_speed_rpm"].value,
@@ -200,6 +218,9 @@ class Pipeline:
             sig["pedal_pct"].value,
             *self._signals.accelerations(t),
         )
+        if self._offset is None:
+            return row
+        return (*row, self._signals.fresh_value(SENSED_MEAN, t))
 
     def _accept(self, t: float, row: tuple[float, ...], flag: str) -> Window | None:
         """A sample the gate passed (its row in FEATURES then AUX order) into the windows."""
@@ -209,6 +230,8 @@ class Pipeline:
         window = self._buffer.add(t, row, flag)
         if window is not None:
             self._windows += 1
+            if self._offset is not None:
+                window.x = grade_column(window.x, window.aux, self._offset.value())
         return window
 
     def reset(self) -> None:

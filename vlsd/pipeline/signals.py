@@ -37,6 +37,9 @@ ACCEL_GROUPS = {"vdc2": "VDC2", "accs": "ACCS"}  # accel_source -> its group ("w
 # wheel speed: it senses g sin(grade) too, which the trip fit (vlsd.tripfit) needs.
 SENSED_ACCEL = "sensed_accel_mps2"
 SENSED_GROUP = "VDC2"
+# The same accelerometer averaged over each sample period (`MeanSignal`), read where the
+# pipeline gives the network a grade input (vlsd.pipeline.grade); the trip fit keeps SENSED_ACCEL.
+SENSED_MEAN = "sensed_mean_mps2"
 TRACKED_GROUPS = tuple(dict.fromkeys(group for group, _ in TRACKED))  # each once, in order
 # Every single-frame group the pipeline may read: the daemon's receive filters and the config's
 # `sources` keys are drawn from this one list.
@@ -122,6 +125,38 @@ class Signal:
         self.t_valid = -math.inf
         self.t_missing = -math.inf
         self.sa = NO_SOURCE
+
+
+class MeanSignal(Signal):
+    """A signal whose value is the mean of what its source gave over the last `span_s` (an
+    accelerometer sends VDC2 every 10 ms, the grid reads it every 100 ms: every frame counts,
+    not the last alone). The mean is over the adopted values in (t - span_s, t], summed in the
+    order they came; a new source or `forget` starts it afresh."""
+
+    __slots__ = ("span_s", "_recent")
+
+    def __init__(self, fixed: int | None, span_s: float) -> None:
+        super().__init__(fixed)
+        self.span_s = span_s
+        self._recent: deque[tuple[float, float]] = deque()
+
+    def offer(self, t: float, sa: int, v: float | None, limit: float) -> int:
+        held_by = self.sa
+        got = super().offer(t, sa, v, limit)
+        if got == 1:
+            assert v is not None
+            recent = self._recent
+            if self.sa != held_by:
+                recent.clear()
+            recent.append((t, v))
+            while recent[0][0] <= t - self.span_s:
+                recent.popleft()
+            self.value = sum(x for _, x in recent) / len(recent)
+        return got
+
+    def forget(self) -> None:
+        super().forget()
+        self._recent.clear()
 
 
 @dataclass(frozen=True)
@@ -281,10 +316,16 @@ class Signals:
         groups: dict[str, str],
         derived_span_s: float | None,
         counters: Counter[str],
+        sensed_mean_s: float = 0.1,
     ) -> None:
         self.counters = counters
         self.warnings: list[str] = []
-        self.by_name = {n: Signal(source_key(sources, groups.get(n, ""), n)) for n in names}
+        self.by_name = {
+            n: MeanSignal(source_key(sources, groups.get(n, ""), n), sensed_mean_s)
+            if n == SENSED_MEAN
+            else Signal(source_key(sources, groups.get(n, ""), n))
+            for n in names
+        }
         self.stale_s = {n: staleness_s.get(n, 0.35) for n in self.by_name}
         self.derived = DerivedAccel(derived_span_s) if derived_span_s is not None else None
         # with a measured acceleration: the wheel speed's slope, to check it against
@@ -349,16 +390,16 @@ class Signals:
         """(wheel-speed slope, accelerometer) at t, NaN where not held fresh: what the trip fit
         reads besides the network's inputs."""
         if self.derived is not None:  # the network's acceleration is the wheel speed's slope
-            a_wheel = self._fresh_value("accel_mps2", t)
+            a_wheel = self.fresh_value("accel_mps2", t)
             sensed = SENSED_ACCEL
         else:  # the network's is the accelerometer; the slope is the plausibility check's
             w = self.wheel_slope
             fresh = w is not None and w.fresh(t, self.stale_s["speed_mps"])
             a_wheel = w.value if fresh and w is not None else math.nan
             sensed = "accel_mps2"
-        return a_wheel, self._fresh_value(sensed, t)
+        return a_wheel, self.fresh_value(sensed, t)
 
-    def _fresh_value(self, name: str, t: float) -> float:
+    def fresh_value(self, name: str, t: float) -> float:
         """A tracked signal's held value if fresh at t, else NaN (also when not tracked)."""
         if name not in self.by_name or self.fresh(name, t) is not None:
             return math.nan
@@ -387,10 +428,12 @@ __all__ = [
     "REFERENCE_TORQUE_RANGE_NM",
     "SENSED_ACCEL",
     "SENSED_GROUP",
+    "SENSED_MEAN",
     "SOURCE_GROUPS",
     "SOURCE_SIGNALS",
     "TRACKED",
     "DerivedAccel",
+    "MeanSignal",
     "ReferenceTorque",
     "Signal",
     "SignalReport",

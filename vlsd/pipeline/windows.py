@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-# The columns of `Window.aux`: wheel speed's slope and the accelerometer (VDC2 or ACCS), m/s2.
+# The columns of `Window.aux`: wheel speed's slope and the accelerometer (VDC2 or ACCS), m/s2;
+# a pipeline with a grade input adds a third, the accelerometer averaged (vlsd.pipeline.grade).
 AUX = ("wheel_accel_mps2", "sensed_accel_mps2")
 
 

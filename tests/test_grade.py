@@ -1,0 +1,111 @@
+"""The grade input: the accelerometer averaged over each sample period, its offset estimated on
+the road, and the sixth column a network trained on roads reads."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from support import write_tiny_model
+from test_pipeline import CRUISE, traffic
+
+from vlsd.errors import DataError
+from vlsd.model import load_model
+from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig
+from vlsd.pipeline import grade as grade_module
+from vlsd.pipeline.grade import GRADE_FEATURE, AccelOffset
+from vlsd.pipeline.signals import MeanSignal
+from vlsd.session import check_model
+
+G_MPS2 = 9.81
+
+
+def test_mean_signal_is_the_mean_of_its_sources_values_over_the_span() -> None:
+    s = MeanSignal(None, 0.1)
+    for k, v in enumerate([0.1, 0.2, 0.3, 0.6]):
+        assert s.offer(1.0 + 0.04 * k, 0x0B, v, 0.15) == 1
+    # at 1.12 s the span (1.02, 1.12] holds 0.2, 0.3 and 0.6
+    assert s.value == pytest.approx((0.2 + 0.3 + 0.6) / 3)
+    assert s.offer(1.125, 0x0C, 5.0, 0.15) == -1  # another sender, while the lock is fresh
+    assert s.offer(1.13, 0x0B, None, 0.15) == 0  # "not available" leaves the mean alone
+    assert s.value == pytest.approx((0.2 + 0.3 + 0.6) / 3)
+    s.forget()
+    assert s.offer(1.15, 0x0C, 1.0, 0.15) == 1  # afresh after forget: nothing of before
+    assert s.value == 1.0
+
+
+def drive(offset: float, grade: float = 0.0, hills_pct: float = 1.5, km: float = 20.0):
+    """Ticks of a truck over rolling hills (+-hills_pct every 1,000 m, plus a constant grade %)
+    at a speed that swings by 3 m/s every minute: (t, speed, wheel slope, accelerometer), the
+    accelerometer noisy, the speed 0.15 s late and the slope 0.5 s late."""
+    rng = np.random.default_rng(3)
+    dt = 0.1
+    t = np.arange(0.0, km * 1000.0 / 20.0, dt)
+    v = 20.0 + 3.0 * np.sin(2 * math.pi * t / 60.0)
+    a = 3.0 * 2 * math.pi / 60.0 * np.cos(2 * math.pi * t / 60.0)
+    x = np.cumsum(v) * dt
+    theta = np.arctan(hills_pct / 100.0 * np.sin(2 * math.pi * x / 1000.0) + grade / 100.0)
+    s = a + G_MPS2 * np.sin(theta) + offset + rng.normal(0.0, 0.05, len(t))
+    late_v = np.interp(t - 0.15, t, v)
+    slope = np.interp(t - 0.5, t, a)
+    return zip(t.tolist(), late_v.tolist(), slope.tolist(), s.tolist(), strict=True)
+
+
+def test_offset_is_the_distance_weighted_mean_over_hills() -> None:
+    est = AccelOffset(0.1, 0.5)
+    values = []
+    for t, v, slope, s in drive(offset=0.03):
+        est.tick(t, v, slope, s)
+        values.append((est.distance_m, est.value()))
+    assert all(math.isnan(value) for d, value in values if d < 5000.0)  # not known yet
+    assert est.distance_m == pytest.approx(20000.0, rel=0.01)
+    assert est.value() == pytest.approx(0.03, abs=0.002)
+    uncounted = AccelOffset(0.1, 0.5)  # the ticks a standing or braking truck gives
+    for t, v, slope, s in drive(offset=0.03, km=6.0):
+        uncounted.tick(t, math.nan if t < 60 else v, 0.8 if t < 120 else slope, s)
+    assert uncounted.distance_m == pytest.approx(6000.0 - 120 * 20.0, rel=0.05)
+
+
+def test_a_constant_grade_reads_as_offset_and_a_large_one_is_not_taken() -> None:
+    """The limit the module states: a trip on one grade cannot tell it from the mounting."""
+    for grade, known in ((0.8, True), (2.0, False)):
+        est = AccelOffset(0.1, 0.5)
+        for t, v, slope, s in drive(offset=0.0, grade=grade, hills_pct=0.0):
+            est.tick(t, v, slope, s)
+        if known:
+            assert est.value() == pytest.approx(G_MPS2 * math.sin(math.atan(0.008)), abs=0.002)
+        else:  # 0.196 m/s^2: beyond MAX_OFFSET_MPS2
+            assert math.isnan(est.value())
+
+
+def test_grade_input_is_a_sixth_column_once_the_offset_is_known(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(grade_module, "MAX_OFFSET_MPS2", 0.2)
+    hill: dict = {**CRUISE, "VDC2": {"accel_mps2": 0.1}}  # cruising, the accelerometer 0.1
+    frames = list(traffic(30.0, lambda t: hill))
+    for min_m, known in ((100.0, True), (5000.0, False)):
+        config = PipelineConfig(grade_input=True, grade_min_distance_m=min_m)
+        p = Pipeline(config)
+        windows = [w for f in frames for w in p.feed(*f)]
+        assert windows and all(w.x.shape == (100, len(FEATURES) + 1) for w in windows)
+        grade = windows[-1].x[:, -1]
+        if known:  # steady on one grade: all of it reads as offset (the test above)
+            assert np.all(np.isfinite(grade)) and np.abs(grade).max() < 1e-9
+        else:
+            assert np.all(np.isnan(grade))
+    assert PipelineConfig(grade_input=True).spec()["features"] == [*FEATURES, GRADE_FEATURE]
+
+
+def test_a_grade_model_needs_a_pipeline_that_gives_the_grade(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="accel_source wheel with grade_input"):
+        PipelineConfig(grade_input=True, accel_source="vdc2")
+    config = PipelineConfig(grade_input=True)
+    model = load_model(str(write_tiny_model(tmp_path / "grade.npz", config)))
+    check_model(model, config.spec())
+    assert PipelineConfig.for_model(model.metadata).grade_input
+    with pytest.raises(DataError, match="expected features") as info:
+        check_model(model, PipelineConfig().spec())
+    assert "\n" not in str(info.value)
