@@ -14,7 +14,7 @@ import can
 import numpy as np
 import pytest
 from sim_drives import Frame, pulls
-from support import REAL_LOGS_DIR
+from support import REAL_LOGS_DIR, write_tiny_model
 
 from vlsd import models
 from vlsd.bulk.asc import read_asc
@@ -158,10 +158,10 @@ def assert_same_windows(a: list[Window], b: list[Window]) -> None:
             np.testing.assert_allclose(wb.aux, wa.aux, rtol=0, atol=1e-9)  # type: ignore[attr-defined]
 
 
-def assert_same_replay(path: Path, config: PipelineConfig) -> int:
+def assert_same_replay(path: Path, config: PipelineConfig, model: Path | None = None) -> int:
     """Replay and bulk replay of one log agree window by window and in the summary; the number
     of windows."""
-    shipped = models.shipped()
+    shipped = model or models.shipped()
     stream, bulk = Session.from_path(shipped, config), BulkSession.from_path(shipped, config)
     a = run_replay(path, stream)
     b = replay_bulk(path, cast(BulkSession, bulk))
@@ -301,6 +301,18 @@ def test_troubled_log_takes_every_branch(logs: dict[str, Path]) -> None:
 def test_replay_equals_streaming_replay(logs: dict[str, Path], name: str) -> None:
     windows = assert_same_replay(logs[name], model_config(reference_torque_nm=None))
     assert windows > 0 or name == "troubled"
+
+
+def test_replay_with_a_grade_input_equals_streaming_replay(
+    logs: dict[str, Path], tmp_path: Path
+) -> None:
+    """A model that reads the grade (vlsd.pipeline.grade): the same masses on both paths."""
+    config = PipelineConfig(grade_input=True, grade_min_distance_m=100.0)
+    model = write_tiny_model(tmp_path / "grade.npz", config)
+    assert assert_same_replay(logs["plain"], config, model) > 0
+    session = Session.from_path(model, config)
+    windows = run_replay(logs["plain"], session).windows
+    assert any(np.isfinite(w.mass_kg) for w, _ in windows)  # the grade known: masses
 
 
 def test_binary_and_compressed_logs_through_the_reader(

@@ -142,11 +142,13 @@ class ActivationRule:
     def accepts(
         self, x: np.ndarray, aux: np.ndarray | None = None, dt_s: float = 0.1
     ) -> str | None:
-        """None if window `x` (T, F in FEATURES order, samples `dt_s` apart; `aux`: the
-        pipeline's accelerations, vlsd.pipeline.windows.AUX) may be used, else the reason why
-        not."""
-        if x.ndim != 2 or x.shape[1] != len(FEATURES) or x.shape[0] < 1:
-            raise ValueError(f"Expected a window of shape (T, {len(FEATURES)}), but got {x.shape}.")
+        """None if window `x` (T, F in FEATURES order, then any further input such as the
+        grade; samples `dt_s` apart; `aux`: the pipeline's accelerations,
+        vlsd.pipeline.windows.AUX) may be used, else the reason why not."""
+        if x.ndim != 2 or x.shape[1] < len(FEATURES) or x.shape[0] < 1:
+            raise ValueError(
+                f"Expected a window of shape (T, {len(FEATURES)} or more), but got {x.shape}."
+            )
         pedal = x[:, _PEDAL]
         pedal_mean, pedal_finite = _mean(pedal)
         accel_mean, accel_finite = _mean(x[:, _ACCEL])
