@@ -11,6 +11,8 @@ import pytest
 from support import write_tiny_model
 from test_pipeline import CRUISE, traffic
 
+from vlsd import models
+from vlsd.config import DaemonConfig
 from vlsd.errors import DataError
 from vlsd.model import load_model
 from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig
@@ -109,3 +111,14 @@ def test_a_grade_model_needs_a_pipeline_that_gives_the_grade(tmp_path: Path) -> 
     with pytest.raises(DataError, match="expected features") as info:
         check_model(model, PipelineConfig().spec())
     assert "\n" not in str(info.value)
+
+
+def test_the_shipped_grade_model_by_name(tmp_path: Path) -> None:
+    """`--model N4g` and the daemon's `model: N4g` find the shipped file; a path is a path."""
+    path = models.resolve("N4g")
+    assert path == models.shipped(models.GRADE) and path.is_file()
+    model = load_model(str(path))
+    assert model.metadata["features"] == [*FEATURES, GRADE_FEATURE]
+    assert model.metadata["dataset"]["conditions"] == "roads"
+    assert models.resolve(str(tmp_path / "N4g")) == tmp_path / "N4g"
+    assert DaemonConfig(model="N4g").model_path() == path

@@ -106,7 +106,7 @@ class DaemonConfig:
 
     def model_path(self) -> Path:
         if self.model is not None:
-            return Path(self.model)
+            return models.resolve(self.model)  # a file, or a shipped model's name (N4g)
         return packaged_model_path(self.truck.profile)
 
     def pipeline_config(self) -> PipelineConfig:

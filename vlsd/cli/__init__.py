@@ -103,7 +103,9 @@ def chosen_model(given: str | None, truck: str = "class2-rigid") -> str:
     """`--model`'s path, or when none is given the model vlsd ships for truck profile `truck`
     (--truck: a shipped profile's name or a profile file)."""
     if given is not None:
-        return given
+        from vlsd.models import resolve
+
+        return str(resolve(given))
     from vlsd.config import packaged_model_path
 
     path = packaged_model_path(truck)

@@ -11,6 +11,10 @@ from vlsd.errors import DataError
 
 NAMES = ("N1", "N2", "N3", "N4")
 DEFAULT = "N4"  # the widest load range
+# R4's network that reads the grade (vlsd.pipeline.grade): trained on random grades and hills;
+# needs VDC2 and 5 km of driving before its first window (README, "A network that reads the
+# grade")
+GRADE = "N4g"
 # truck profile -> its shipped models (the last: its default, for the daemon, replay, fleet
 # replay, calibrate and the demo when no model is given); the default profile's: NAMES, DEFAULT
 PROFILE_MODELS = {"class5-tractor": ("tractor/N1", "tractor/N2", "tractor/N3", "tractor/N4")}
@@ -19,6 +23,16 @@ PROFILE_MODELS = {"class5-tractor": ("tractor/N1", "tractor/N2", "tractor/N3", "
 def shipped(name: str | None = None) -> Path:
     """The path of a shipped model (None: the default)."""
     return Path(str(resources.files("vlsd.models") / f"{name or DEFAULT}.npz"))
+
+
+def resolve(given: str) -> Path:
+    """A model given by the user: the file at `given`, else the shipped model of that name
+    (N1-N4, N4g, tractor/N4, ...), else `given` as it is (whoever opens it says it is missing)."""
+    path = Path(given)
+    shipped_names = (*NAMES, GRADE, *(n for ns in PROFILE_MODELS.values() for n in ns))
+    if not path.exists() and given in shipped_names:
+        return shipped(given)
+    return path
 
 
 def default_for(profile: str) -> Path:
