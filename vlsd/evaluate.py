@@ -50,6 +50,8 @@ if TYPE_CHECKING:
 # The class-2 truck's; another truck's are its profile's `test_masses()` (`vlsd evaluate --truck`)
 TEST_MASSES = tuple(REFERENCE_TRUCK.curb_mass_kg + 200.0 * k for k in range(21))
 FLAGGED = ("braking", "speed_low", "speed_high")
+# a window a model cannot read: its grade input not known yet, or refused (vlsd.pipeline.grade)
+NOT_FINITE = "an input not known (the grade: the accelerometer's offset)"
 # The issue's conditions, in its order; `vlsd evaluate --conditions` defaults to all of them.
 CONDITIONS = ("flat", "hills1.5", "hills3", "grade+2", "grade-2", "head5", "tail5")
 ACCEL_KEY = "accelerometer"  # key of the pipeline whose acceleration is VDC2's accelerometer
@@ -165,7 +167,12 @@ def condition_cycle(
                 k = round((w.t_start_s - spec.start_s) * rate[key])
                 if k in wanted[key]:
                     name = wanted[key][k]
-                    found[key][name] = TestWindow(mass_kg, name, w.x, tuple(sorted(w.flags)), "")
+                    flags = tuple(sorted(w.flags))
+                    found[key][name] = (
+                        TestWindow(mass_kg, name, w.x, flags, "")
+                        if np.isfinite(w.x).all()
+                        else TestWindow(mass_kg, name, None, flags, NOT_FINITE)
+                    )
         if not sessions:
             continue
         watch.feed(to_message((t_s, can_id, data)))
