@@ -95,9 +95,10 @@ class Pipeline:
         self._buffer = WindowBuffer(cfg.window_len, cfg.hop_len, self._dt, len(FEATURES))
         self._fit_rows: list[FitSample] | None = None
         # the accelerometer's offset, for the grade input (kept through resets: the sensor's)
-        lag = cfg.derived_accel_span_s / 2  # the slope's lag (DerivedAccel)
-        offset = AccelOffset(self._dt, lag, cfg.grade_min_distance_m)
-        self._offset = offset if cfg.grade_input else None
+        self._offset: AccelOffset | None = None
+        if cfg.grade_input:  # the wheel speed's slope lags by half its span (DerivedAccel)
+            lag = cfg.derived_accel_span_s / 2
+            self._offset = AccelOffset(self._dt, lag, cfg.grade_min_distance_m)
 
     def keep_fit_samples(self) -> list[FitSample]:
         """From now on, every sample for the trip fit goes into the list returned, as (time,
