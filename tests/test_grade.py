@@ -4,7 +4,9 @@ the road, and the sixth column a network trained on roads reads."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pytest
@@ -12,14 +14,21 @@ from support import write_tiny_model
 from test_pipeline import CRUISE, traffic
 
 from vlsd import models
+from vlsd.aggregate import ON_GRADE
+from vlsd.bulk.replay import BulkSession, difference, replay_bulk
 from vlsd.config import DaemonConfig
+from vlsd.dataset import road_and_wind_spec
 from vlsd.errors import DataError
 from vlsd.model import load_model
 from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig
 from vlsd.pipeline import grade as grade_module
 from vlsd.pipeline.grade import GRADE_FEATURE, AccelOffset
 from vlsd.pipeline.signals import MeanSignal
-from vlsd.session import check_model
+from vlsd.replay import run_replay
+from vlsd.session import Session, check_model
+from vlsd.sim.drivers import Manoeuvre
+from vlsd.sim.output import to_message, write_log
+from vlsd.sim.scenario import ManoeuvreRun
 
 G_MPS2 = 9.81
 
@@ -122,3 +131,109 @@ def test_the_shipped_grade_model_by_name(tmp_path: Path) -> None:
     assert model.metadata["dataset"]["conditions"] == "roads"
     assert models.resolve(str(tmp_path / "N4g")) == tmp_path / "N4g"
     assert DaemonConfig(model="N4g").model_path() == path
+
+
+def test_the_offset_is_carried_into_a_later_trip() -> None:
+    """The daemon's state file keeps it: a later trip knows it from its first tick."""
+    est = AccelOffset(0.1, 0.5)
+    for t, v, slope, s in drive(offset=0.03):
+        est.tick(t, v, slope, s)
+    carried = est.carried()
+    assert carried["distance_m"] == pytest.approx(est.distance_m)
+    later = AccelOffset(0.1, 0.5)
+    assert math.isnan(later.value())
+    later.restore(carried)
+    assert later.value() == pytest.approx(est.value(), abs=1e-12)  # before any tick
+    for t, v, slope, s in drive(offset=0.03, km=6.0):
+        later.tick(t, v, slope, s)
+    assert later.distance_m == pytest.approx(26000.0, rel=0.01)
+    assert later.value() == pytest.approx(0.03, abs=0.002)
+    far = AccelOffset(0.1, 0.5)
+    far.restore({"offset_mps2": 0.01, "distance_m": 1e9})  # capped: a remount is relearned
+    assert far.distance_m == grade_module.MAX_CARRIED_M and far.value() == pytest.approx(0.01)
+    for bad in ({"offset_mps2": math.nan, "distance_m": 1.0}, {"offset_mps2": "0.1"}, {}):
+        with pytest.raises(ValueError, match="Expected offset_mps2") as info:
+            far.restore(bad)  # type: ignore[arg-type]
+        assert "\n" not in str(info.value)
+    assert far.value() == pytest.approx(0.01)  # a refused one changes nothing
+
+
+def hill_frames(grade_pct: float = 2.0, mass_kg: float = 8000.0):
+    """A pull on a constant grade, VDC2 on the bus, and the accelerometer's true offset."""
+    spec = road_and_wind_spec(mass_kg, 3, f"grade:{grade_pct:g}", "calm")
+    run = ManoeuvreRun(spec, Manoeuvre(66.0, 0.3, 0.9, 1.0, 40.0))
+    return list(run.frames()), run.ecus.accel_bias
+
+
+def paired_sessions(tmp_path: Path, session_type: type[Session] = Session):
+    """N4 with a (random-weight) grade model, and each alone, all knowing the offset."""
+    flat = load_model(str(models.shipped()))
+    config = PipelineConfig.for_model(flat.metadata)
+    graded = replace(config, grade_input=True)
+    grade = load_model(
+        str(write_tiny_model(tmp_path / "grade.npz", graded, **{"gate": flat.metadata["gate"]}))
+    )
+    return (
+        session_type(flat, config, grade_model=grade),
+        Session(flat, config),
+        Session(grade, graded),
+    )
+
+
+def test_a_grade_model_paired_with_n4_takes_its_windows_on_grades(tmp_path: Path) -> None:
+    frames, bias = hill_frames()
+    pair, flat, grade = paired_sessions(tmp_path)
+    for s in (pair, grade):
+        s.restore_offset({"offset_mps2": bias, "distance_m": 50_000.0})
+    got = {}
+    for f in frames:
+        msg = to_message(f)
+        for name, s in (("pair", pair), ("flat", flat), ("grade", grade)):
+            for w, _ in s.feed(msg):
+                got.setdefault(name, []).append(w)
+    assert [w.t_end_s for w in got["pair"]] == [w.t_end_s for w in got["flat"]]
+    on_grade = [k for k, w in enumerate(got["flat"]) if w.reason == ON_GRADE]
+    assert on_grade and pair.stats().grade_windows == len(on_grade)
+    assert flat.stats().grade_windows == 0
+    for k, w in enumerate(got["pair"]):
+        if k in on_grade:  # the grade model's mass, used
+            assert w.reason is None and w.mass_kg == got["grade"][k].mass_kg
+        else:  # N4's, its own verdict
+            assert (w.reason, w.mass_kg) == (got["flat"][k].reason, got["flat"][k].mass_kg)
+
+
+def test_without_a_known_offset_the_pair_is_n4(tmp_path: Path) -> None:
+    frames, _ = hill_frames()
+    pair, flat, _ = paired_sessions(tmp_path)
+    for f in frames:
+        pair.feed(to_message(f)), flat.feed(to_message(f))
+    assert pair.stats().grade_windows == 0
+    assert pair.stats().activation_rejections == flat.stats().activation_rejections
+    assert pair.stats().activation_rejections[ON_GRADE] > 0
+    assert pair.carried_offset()["distance_m"] > 0 and flat.carried_offset() is None
+
+
+def test_a_pair_needs_a_model_trained_on_flat_roads_and_a_grade_model(tmp_path: Path) -> None:
+    flat = load_model(str(models.shipped()))
+    config = PipelineConfig.for_model(flat.metadata)
+    roads = load_model(str(models.shipped(models.GRADE)))
+    with pytest.raises(DataError, match="grade model: expected features") as info:
+        Session(flat, config, grade_model=flat)
+    assert "\n" not in str(info.value)
+    with pytest.raises(DataError, match="paired with a model trained on flat roads"):
+        Session(roads, PipelineConfig.for_model(roads.metadata), grade_model=roads)
+
+
+def test_the_bulk_path_gives_a_pair_the_same_windows(tmp_path: Path) -> None:
+    frames, bias = hill_frames()
+    log = tmp_path / "hill.log"
+    write_log(log, frames)
+    stream = paired_sessions(tmp_path)[0]
+    bulk = cast(BulkSession, paired_sessions(tmp_path, BulkSession)[0])
+    for s in (stream, bulk):
+        s.restore_offset({"offset_mps2": bias, "distance_m": 50_000.0})
+    a, b = run_replay(log, stream), replay_bulk(log, bulk)
+    assert stream.stats().grade_windows > 0
+    assert difference(b.windows, a.windows) is None, difference(b.windows, a.windows)
+    assert difference(bulk.stats(), stream.stats()) is None
+    assert bulk.carried_offset() == stream.carried_offset()

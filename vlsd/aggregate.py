@@ -281,6 +281,8 @@ class Aggregator:
         self.windows_used_total = 0
         self.loading_stops = 0
         self.last_reason: str | None = None  # the latest window's rejection (None: used)
+        self.last_on_grade = False  # the latest window used the grade model's mass
+        self.grade_windows = 0  # windows used with the grade model's mass
         self._t_s: float | None = None
         self._standstill_since: float | None = None
         self._stop_counted = False
@@ -304,12 +306,18 @@ class Aggregator:
         x: np.ndarray,
         aux: np.ndarray | None = None,
         dt_s: float = 0.1,
+        grade_mass_kg: float = math.nan,
     ) -> bool:
         """Offer one window and its estimate (`aux`, `dt_s`: ActivationRule.accepts); True if
-        the activation rule let it in."""
+        the activation rule let it in. `grade_mass_kg`: a model's that reads the grade, taken
+        instead (`last_on_grade`) where the window is refused only for its grade."""
         self.windows_seen += 1
         self._t_s = t_end_s
         reason = self.config.activation.accepts(x, aux, dt_s)
+        self.last_on_grade = reason == ON_GRADE and math.isfinite(grade_mass_kg)
+        if self.last_on_grade:
+            reason, mass_kg = None, grade_mass_kg
+            self.grade_windows += 1
         if reason is None and not math.isfinite(mass_kg):
             reason = "invalid"
         self.last_reason = reason

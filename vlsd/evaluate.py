@@ -24,7 +24,7 @@ import os
 import random
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -35,9 +35,10 @@ from vlsd.aggregate import PUBLISHED_FROM, AggregateConfig
 from vlsd.dataset import road_and_wind_spec
 from vlsd.model.runtime import LstmModel
 from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig
+from vlsd.pipeline.config import wants_grade
 from vlsd.progress import Progress
 from vlsd.rls import RlsMassEstimator, RlsMassGradeEstimator
-from vlsd.session import Session
+from vlsd.session import Session, trained_on_flat_roads
 from vlsd.sim.cycle import TEST_WINDOWS
 from vlsd.sim.ecu import SensorConfig
 from vlsd.sim.output import to_message
@@ -57,6 +58,11 @@ CONDITIONS = ("flat", "hills1.5", "hills3", "grade+2", "grade-2", "head5", "tail
 ACCEL_KEY = "accelerometer"  # key of the pipeline whose acceleration is VDC2's accelerometer
 ROAD_SEED_OFFSET = 7_000_001  # evaluation roads and winds: never a training run's seed
 HILL_WAVELENGTHS_M = (500.0, 1500.0)  # each test cycle's hills: a wavelength drawn in this range
+# The trip before each test cycle, for the accelerometer's offset a daemon's state file carries
+# into it (`Estimator.carried_offset`): the same truck's sensor, another seed, a road of rolling
+# hills of +-1.5 % drawn afresh.
+PREVIOUS_TRIP_SEED_OFFSET = 9_000_011
+PREVIOUS_TRIP_CONDITION = "hills1.5"
 _CONDITION = re.compile(r"^(flat|hills|grade|head|tail|gusts)([-+]?\d+(?:\.\d+)?)?$")
 
 
@@ -102,6 +108,24 @@ class Condition:
         return "flat", "calm"
 
 
+@dataclass(frozen=True)
+class Estimator:
+    """What a published estimate comes from: `model`; `grade_model`, a model that reads the
+    grade, for the windows `model` is refused on grades (Session's `grade_model`); with
+    `carried_offset`, the accelerometer's offset from a previous trip of the same truck, as the
+    daemon's state file carries it (a model that does not read the grade ignores it)."""
+
+    model: LstmModel
+    grade_model: LstmModel | None = None
+    carried_offset: bool = False
+
+    def carries(self) -> bool:
+        """Whether it starts the cycle from a previous trip's offset."""
+        return self.carried_offset and (
+            self.grade_model is not None or wants_grade(self.model.metadata)
+        )
+
+
 @dataclass
 class PublishedRun:
     """The published estimate of one test cycle (one model, one mass), as the daemon makes it."""
@@ -133,7 +157,7 @@ def condition_cycle(
     configs: Mapping[str, PipelineConfig],
     seed: int = 0,
     condition: Condition = Condition("flat"),
-    published: Mapping[str, LstmModel] | None = None,
+    published: Mapping[str, Estimator] | None = None,
     truck: TruckProfile | None = None,
 ) -> CycleResult:
     """One simulated test cycle under `condition`: the T1-T6 windows cut by a pipeline of each
@@ -150,16 +174,25 @@ def condition_cycle(
     rate = {key: cfg.sample_rate_hz for key, cfg in configs.items()}
     wanted = {key: {round(w.start_s * rate[key]): w.name for w in TEST_WINDOWS} for key in configs}
     found: dict[str, dict[str, TestWindow]] = {key: {} for key in configs}
-    sessions = {
-        published_name(name, mode): Session(
-            m,
-            PipelineConfig.for_model(m.metadata),
-            AggregateConfig(published_from=mode),
-            truck=truck.params if truck is not None else REFERENCE_TRUCK,
-        )
-        for name, m in (published or {}).items()
-        for mode in PUBLISHED_FROM
-    }
+    published = published or {}
+    carried = None
+    carrying = [e for e in published.values() if e.carries()]
+    if carrying:
+        config = replace(PipelineConfig.for_model(carrying[0].model.metadata), grade_input=True)
+        carried = previous_trip_offset(mass_kg, seed, run.ecus.accel_bias, kw, config)
+    sessions = {}
+    for name, e in published.items():
+        for mode in PUBLISHED_FROM:
+            session = Session(
+                e.model,
+                PipelineConfig.for_model(e.model.metadata),
+                AggregateConfig(published_from=mode),
+                truck=truck.params if truck is not None else REFERENCE_TRUCK,
+                grade_model=e.grade_model,
+            )
+            if carried is not None and e.carries():
+                session.restore_offset(carried)
+            sessions[published_name(name, mode)] = session
     watch = PublishedWatch(mass_kg, sessions, spec.start_s)
     for t_s, can_id, data in run.frames():
         for key, pipeline in pipelines.items():
@@ -184,6 +217,30 @@ def condition_cycle(
             for tw in TEST_WINDOWS
         ]
     return result
+
+
+def previous_trip_offset(
+    mass_kg: float,
+    seed: int,
+    accel_bias_mps2: float,
+    kw: Mapping[str, Any],
+    config: PipelineConfig,
+) -> dict[str, float]:
+    """The accelerometer's offset estimate (vlsd.pipeline.grade.AccelOffset.carried) of a
+    pipeline of `config` (with the grade input) after the tailored WLTC driven once before a
+    test cycle by the same truck: its sensor's offset `accel_bias_mps2`, another seed
+    (PREVIOUS_TRIP_SEED_OFFSET) and a road of PREVIOUS_TRIP_CONDITION; `kw`: the truck's
+    parameters and sensors, as the test cycle's."""
+    trip_seed = seed + PREVIOUS_TRIP_SEED_OFFSET
+    road, wind = Condition(PREVIOUS_TRIP_CONDITION).specs(trip_seed)
+    run = CycleRun(road_and_wind_spec(mass_kg, trip_seed, road, wind, trip_seed, **kw))
+    run.ecus.accel_bias = accel_bias_mps2
+    pipeline = Pipeline(config)
+    for t_s, can_id, data in run.frames():
+        pipeline.feed(t_s, can_id, data)
+    offset = pipeline.accel_offset
+    assert offset is not None  # grade_input
+    return offset.carried()
 
 
 def published_name(model: str, mode: str) -> str:
@@ -244,7 +301,7 @@ def _job(args: tuple[float, dict[str, Any], int]) -> list[TestWindow]:
 
 def _condition_job(
     args: tuple[
-        float, dict[str, dict[str, Any]], int, str, dict[str, LstmModel], TruckProfile | None
+        float, dict[str, dict[str, Any]], int, str, dict[str, Estimator], TruckProfile | None
     ],
 ) -> CycleResult:
     mass, cfgs, seed, condition, models, truck = args
@@ -268,17 +325,17 @@ def condition_set(
     condition: Condition,
     masses: Sequence[float] = TEST_MASSES,
     seed: int = 0,
-    published: Mapping[str, LstmModel] | None = None,
+    published: Mapping[str, Estimator] | None = None,
     workers: int | None = None,
     progress: bool | None = None,
     truck: TruckProfile | None = None,
 ) -> list[CycleResult]:
     """`condition_cycle` at every mass (seed `seed * 1000 + k` for the k-th, as `test_set`);
-    each model of `published` only at the masses of its own range."""
+    each estimator of `published` only at the masses of its model's range."""
     cfgs = {key: c.to_dict() for key, c in configs.items()}
     jobs = []
     for k, m in enumerate(masses):
-        mine = {n: model for n, model in (published or {}).items() if _in_range(m, model)}
+        mine = {n: e for n, e in (published or {}).items() if _in_range(m, e.model)}
         jobs.append((m, cfgs, seed * 1000 + k, condition.name, mine, truck))
     label = f"test cycles, {condition.name}"
     return list(_pool(_condition_job, jobs, workers, label, progress))
@@ -434,9 +491,7 @@ def _common(windows: Sequence[TestWindow], others: Sequence[TestWindow]) -> list
     ]
 
 
-def published_summary(
-    cycles: Sequence[CycleResult], models: Mapping[str, LstmModel]
-) -> dict[str, Any]:
+def published_summary(cycles: Sequence[CycleResult], models: Mapping[str, Any]) -> dict[str, Any]:
     """Per model, over the masses of its range: the worst published error after the first value,
     how many cycles never published, and the latest first estimate (cycle time and gated s)."""
     out: dict[str, Any] = {}
@@ -473,12 +528,18 @@ def evaluate_conditions(
     progress: bool | None = None,
     published: Sequence[str] | None = None,
     truck: TruckProfile | None = None,
+    grade_model: tuple[str, LstmModel] | None = None,
+    carried_offset: bool = False,
 ) -> dict[str, Any]:
     """The protocol under each condition: T1-T6 tables of the models (grouped by the pipeline
     each was trained behind) and, with `rls`, of the RLS baselines, and the published estimate
-    of the models named in `published` (default: all). The top-level `table`, `estimates` and
-    `gate` are the flat road's (or the first condition's), as before conditions existed;
-    `conditions` holds them all. `truck`: the profile simulated (default: the class-2 truck)."""
+    of the models named in `published` (default: all); with `grade_model` (its name and
+    model), also that of each of them trained on flat roads paired with it ("N4+N4g": the
+    grade model for the windows on grades); with `carried_offset`, every estimator that reads
+    the grade starts from a previous trip's offset (`Estimator`). The top-level `table`,
+    `estimates` and `gate` are the flat road's (or the first condition's), as before conditions
+    existed; `conditions` holds them all. `truck`: the profile simulated (default: the class-2
+    truck)."""
     conditions = [Condition(c) for c in CONDITIONS] if conditions is None else conditions
     if not conditions:
         raise ValueError("Expected at least one condition, but got none.")
@@ -494,8 +555,16 @@ def evaluate_conditions(
         settings = {**first.to_dict(), "accel_source": "vdc2", "grade_input": False}
         configs[ACCEL_KEY] = PipelineConfig(**settings)
     per_condition: dict[str, Any] = {}
+    publishing = {
+        n: Estimator(models[n], carried_offset=carried_offset)
+        for n in (models if published is None else published)
+    }
+    if grade_model is not None:
+        grade_name, grade = grade_model
+        for n, e in list(publishing.items()):
+            if trained_on_flat_roads(e.model):
+                publishing[f"{n}+{grade_name}"] = Estimator(e.model, grade, carried_offset)
     for cond in conditions:
-        publishing = {n: models[n] for n in (models if published is None else published)}
         cycles = condition_set(configs, cond, masses, seed, publishing, workers, progress, truck)
         part_all: dict[str, dict[str, Any]] = {"table": {}, "estimates": {}, "gate": {}}
         for key, names in by_config.items():

@@ -116,6 +116,7 @@ class SessionStats:
     # masses not published: an estimate or a held value outside the publishable bounds
     mass_refused: Counter[str] = field(default_factory=Counter)
     mass_bounds_kg: tuple[float, float] | None = None  # what may be published
+    grade_windows: int = 0  # windows used with the grade model's estimate (on grades)
 
     def to_dict(self) -> dict[str, Any]:
         """The summary as JSON-ready values (replay's summary line is built from it)."""
@@ -158,6 +159,20 @@ def trained_on_flat_roads(model: LstmModel) -> bool:
     return conditions == "flat"
 
 
+def _paired(model: LstmModel, grade_model: LstmModel, config: PipelineConfig) -> PipelineConfig:
+    """The pipeline for `model` (trained on flat roads) with `grade_model` (one that reads the
+    grade) for its windows on grades: `config` with the grade input, both models checked
+    against it (DataError, one line)."""
+    if not trained_on_flat_roads(model):
+        raise DataError(
+            "grade model: expected it paired with a model trained on flat roads, but the model "
+            "was trained on roads (it takes grades itself)"
+        )
+    config = replace(config, grade_input=True)
+    check_model(grade_model, config.spec(), "grade model")
+    return config
+
+
 class Session:
     """Feed it messages (`feed`), read it back (`current`, `stats`)."""
 
@@ -169,10 +184,18 @@ class Session:
         held_mass_kg: float | None = None,
         calibration: Calibration | None = None,
         truck: TruckParams = REFERENCE_TRUCK,
+        grade_model: LstmModel | None = None,
     ) -> None:
         config = pipeline_config or PipelineConfig()
-        check_model(model, config.spec())  # again after from_path: cheap, and Session(model) too
+        if grade_model is not None:
+            config = _paired(model, grade_model, config)
+        # again after from_path: cheap, and Session(model) too
+        check_model(model, (replace(config, grade_input=False) if grade_model else config).spec())
         self.model = model
+        # a model that reads the grade, for the windows `model` (trained on flat roads) is
+        # refused for being on a grade (vlsd.aggregate.ON_GRADE)
+        self.grade_model = grade_model
+        self._main_width = len(model.metadata["features"])
         self.calibration = calibration  # the truck's correction (vlsd.calibration), if any
         self.config = config
         self._pipeline = Pipeline(config)
@@ -260,21 +283,41 @@ class Session:
     def _estimates(self, windows: list[Window]) -> list[tuple[WindowEstimate, Published]]:
         """The windows one message completed, each with the model's mass (the bulk path,
         vlsd.bulk.replay, batches the model's calls here)."""
-        return [self._estimate(window, self._window_mass(window.x)) for window in windows]
+        grade = self.grade_model
+        return [
+            self._estimate(
+                window,
+                self._window_mass(self.model, self.main_inputs(window.x)),
+                math.nan if grade is None else self._window_mass(grade, window.x),
+            )
+            for window in windows
+        ]
 
-    def _window_mass(self, x: np.ndarray) -> float:
-        """The model's mass for one window (calibrated where there is a calibration)."""
+    def main_inputs(self, x: np.ndarray) -> np.ndarray:
+        """A window's columns that `model` reads (all but the grade, where a grade model is
+        paired with it)."""
+        return x if x.shape[1] == self._main_width else x[:, : self._main_width]
+
+    def _window_mass(self, model: LstmModel, x: np.ndarray) -> float:
+        """A model's mass for one window (calibrated where there is a calibration)."""
         try:
             if self.calibration is None:
-                return self.model.predict_one(x)
-            return self.calibration.estimate(self.model, x)
+                return model.predict_one(x)
+            return self.calibration.estimate(model, x)
         except ValueError:  # non-finite features: the aggregator refuses it as invalid
             return float("nan")
 
-    def _estimate(self, window: Window, mass_kg: float) -> tuple[WindowEstimate, Published]:
-        """One window and its mass through the aggregator (the trip fit has its samples)."""
+    def _estimate(
+        self, window: Window, mass_kg: float, grade_mass_kg: float = math.nan
+    ) -> tuple[WindowEstimate, Published]:
+        """One window and its mass (and the grade model's, where there is one) through the
+        aggregator (the trip fit has its samples)."""
         agg = self._aggregator
-        used = agg.add_window(window.t_end_s, mass_kg, window.x, window.aux, self._observe_dt)
+        used = agg.add_window(
+            window.t_end_s, mass_kg, window.x, window.aux, self._observe_dt, grade_mass_kg
+        )
+        if used and agg.last_on_grade:
+            mass_kg = grade_mass_kg
         reason = None if used else agg.last_reason
         return WindowEstimate(window.t_start_s, window.t_end_s, mass_kg, reason), agg.current()
 
@@ -299,6 +342,19 @@ class Session:
     def current(self) -> Published:
         return self._aggregator.current()
 
+    def carried_offset(self) -> dict[str, float] | None:
+        """The accelerometer's offset estimate to carry into the next trip (the daemon's state
+        file), where the grade is an input (vlsd.pipeline.grade.AccelOffset.carried)."""
+        offset = self._pipeline.accel_offset
+        return None if offset is None else offset.carried()
+
+    def restore_offset(self, carried: dict[str, float]) -> None:
+        """Start from an earlier trip's offset estimate (ValueError, one line, if it cannot be
+        one); nothing where the grade is not an input."""
+        offset = self._pipeline.accel_offset
+        if offset is not None:
+            offset.restore(carried)
+
     def latest(self, name: str, t_s: float) -> float | None:
         """A tracked signal's held value if fresh at `t_s` (e.g. `speed_mps`, `current_gear`)."""
         return self._pipeline.latest(name, t_s)
@@ -318,6 +374,7 @@ class Session:
             loading_stops=agg.loading_stops,
             published=agg.current(),
             mass_refused=Counter(agg.refused),
+            grade_windows=agg.grade_windows,
             mass_bounds_kg=agg.config.mass_bounds_kg,
             **counts,
         )

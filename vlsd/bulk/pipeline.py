@@ -41,6 +41,7 @@ from vlsd.pipeline.core import (
     PipelineStats,
 )
 from vlsd.pipeline.gate import DRIVELINE, MIN_RATIO_SPEED_MPS, REQUIRED
+from vlsd.pipeline.grade import AccelOffset
 from vlsd.pipeline.signals import (
     MAX_ACCEL_MISMATCH_MPS2,
     NO_SOURCE,
@@ -664,6 +665,11 @@ class BulkPipeline:
                 sig.value, sig.t_valid, sig.t_missing, sig.sa = engine
             p._apply(t_s, can_id, data)
         return out
+
+    @property
+    def accel_offset(self) -> AccelOffset | None:
+        """The pipeline's offset estimate (Pipeline.accel_offset), ticked as it would be."""
+        return self.pipeline.accel_offset
 
     def latest(self, name: str, t_s: float) -> float | None:
         """A signal's held value after the current event's frame, if fresh at t_s (the

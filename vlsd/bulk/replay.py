@@ -177,11 +177,15 @@ class BulkSession(Session):
         MODEL_BATCH of them."""
         queue = self._queue
         windows = [w for w in queue if isinstance(w, Window)]
-        mass = iter(masses(self.model, [w.x for w in windows]))
+        mass = iter(masses(self.model, [self.main_inputs(w.x) for w in windows]))
+        grade = self.grade_model
+        grade_mass = iter(
+            [math.nan] * len(windows) if grade is None else masses(grade, [w.x for w in windows])
+        )
         out = []
         for item in queue:
             if isinstance(item, Window):
-                out.append(self._estimate(item, next(mass)))
+                out.append(self._estimate(item, next(mass), next(grade_mass)))
             else:
                 item()
         queue.clear()
@@ -207,7 +211,10 @@ class BulkSession(Session):
         self._fit = cast(Any, _WaitingFit(fit, self._queue))
         stops = 0  # the loading stops when the queue was last done
         bulk = BulkPipeline(self.config)
+        carried = self.carried_offset()  # restored before (`restore_offset`), or nothing yet
         self._pipeline = cast(Any, bulk)
+        if carried is not None and carried["distance_m"] > 0:
+            self.restore_offset(carried)
         self._fit_rows = bulk.keep_fit_samples()
         events = bulk.prepare(frames)
         t = frames.t

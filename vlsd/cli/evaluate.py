@@ -46,6 +46,21 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "through the daemon's session (default: every model)",
     )
     p.add_argument(
+        "--grade-model",
+        default=None,
+        metavar="MODEL",
+        help="a model that reads the grade (a file, or a shipped name: N4g): each published "
+        "model trained on flat roads is also simulated paired with it (N4+N4g: its windows on "
+        "grades go to MODEL)",
+    )
+    p.add_argument(
+        "--carried-offset",
+        action="store_true",
+        help="the published estimates that read the grade start each cycle from the "
+        "accelerometer's offset of a previous trip of the same truck (the daemon's state file "
+        "carries it); default: learned from nothing in the cycle",
+    )
+    p.add_argument(
         "--conditions",
         default=None,
         help="comma-separated roads and winds: flat, hillsA (rolling hills, amplitude A %%), "
@@ -100,6 +115,11 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--published: expected names among {', '.join(models)}, but got {unknown}"
         )
+    grade_model = None
+    if args.grade_model is not None:
+        grade_path = shipped.resolve(args.grade_model)
+        grade_model = (grade_path.stem, load_model(str(grade_path)))
+        check_model_profile(grade_model[1].metadata, truck, f"grade model {grade_path}")
     masses = test_masses(truck, args.mass_step_kg)
     result = evaluate_conditions(
         models,
@@ -110,6 +130,8 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         workers=args.workers,
         published=published,
         truck=truck,
+        grade_model=grade_model,
+        carried_offset=args.carried_offset,
     )
     paths_out = write(result, args.output)
     print(markdown(result))

@@ -100,6 +100,12 @@ class Pipeline:
             lag = cfg.derived_accel_span_s / 2
             self._offset = AccelOffset(self._dt, lag, cfg.grade_min_distance_m)
 
+    @property
+    def accel_offset(self) -> AccelOffset | None:
+        """The accelerometer's offset estimate (vlsd.pipeline.grade), where the grade is an
+        input."""
+        return self._offset
+
     def keep_fit_samples(self) -> list[FitSample]:
         """From now on, every sample for the trip fit goes into the list returned, as (time,
         row in FEATURES then AUX order, whether the gate passed it): the gated ones and those

@@ -41,13 +41,17 @@ MAX_ACCEL_MPS2 = 0.5  # ticks accelerating or braking harder than this are left 
 # 0.1 m/s^2 is a sensor tilted by 0.6 degrees, five sigmas of the simulated one; more is a trip
 # on a long grade (a constant 2 % reads as 0.196) or a sensor mounted askew.
 MAX_OFFSET_MPS2 = 0.1
+# The distance carried over from earlier trips (`AccelOffset.restore`) is capped: the estimate
+# keeps learning, so a sensor remounted or knocked askew is relearned within about as far.
+MAX_CARRIED_M = 200_000.0
 
 
 class AccelOffset:
     """The accelerometer's offset from every sample-period tick where the wheel speed and the
     accelerometer are both held fresh and the truck moves: `tick` each period, `value` any time
     (NaN until MIN_DISTANCE_M are driven). Kept across loading stops and power cycles: the
-    offset is the sensor's mounting, not the load."""
+    offset is the sensor's mounting, not the load; and across trips, in the daemon's state
+    file (`carried`, `restore`)."""
 
     __slots__ = (
         "dt",
@@ -94,6 +98,35 @@ class AccelOffset:
     def distance_m(self) -> float:
         return self._distance
 
+    def carried(self) -> dict[str, float]:
+        """What a later trip starts from (`restore`): the running offset, unclipped, and the
+        distance behind it."""
+        distance = self._distance
+        offset = (self._sv - self._kinetic) / distance if distance > 0 else 0.0
+        return {"offset_mps2": offset, "distance_m": distance}
+
+    def restore(self, carried: dict[str, float]) -> None:
+        """Start from an earlier trip's `carried` (at most MAX_CARRIED_M of it), as if that
+        distance had been driven now; raises ValueError, one line, for values that cannot be an
+        offset estimate."""
+        offset, distance = carried.get("offset_mps2"), carried.get("distance_m")
+        if not (
+            isinstance(offset, int | float)
+            and isinstance(distance, int | float)
+            and math.isfinite(offset)
+            and abs(offset) <= 10 * MAX_OFFSET_MPS2
+            and math.isfinite(distance)
+            and distance >= 0
+        ):
+            raise ValueError(
+                f"Expected offset_mps2 within +-{10 * MAX_OFFSET_MPS2:g} and distance_m >= 0, "
+                f"but got {carried!r:.120}"
+            )
+        distance = min(float(distance), MAX_CARRIED_M)
+        self._distance = distance
+        self._sv = float(offset) * distance
+        self._kinetic = 0.0
+
     def value(self) -> float:
         """The offset in m/s^2; NaN before MIN_DISTANCE_M, and where beyond MAX_OFFSET_MPS2."""
         if self._distance < self.min_distance_m:
@@ -115,6 +148,7 @@ def grade_column(x: np.ndarray, aux: np.ndarray | None, offset_mps2: float) -> n
 __all__ = [
     "GRADE_FEATURE",
     "MAX_ACCEL_MPS2",
+    "MAX_CARRIED_M",
     "MAX_OFFSET_MPS2",
     "MIN_DISTANCE_M",
     "AccelOffset",
