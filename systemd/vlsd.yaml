@@ -88,6 +88,9 @@ truck:
 # vlsd/models/N4.npz; class5-tractor: vlsd/models/tractor/N4.npz). A profile file vlsd ships no
 # model for needs one here.
 model: null
+# A model that reads the grade (N4g, or a file; it needs VDC2) for the windows `model` refuses
+# on a grade; null: none. Its accelerometer offset is kept in state_file across trips.
+grade_model: null
 
 # CVW (PGN 65136) broadcast period in seconds, 0.1..60. The FMS standard uses 10.
 broadcast_period_s: 1.0

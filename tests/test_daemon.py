@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import logging
+import math
 import os
 import random
 import re
@@ -17,12 +18,14 @@ import time
 import uuid
 from collections import Counter
 from collections.abc import Callable, Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import can
 import pytest
 from support import write_tiny_model
+from test_grade import hill_frames
 
 from vlsd import daemon as daemon_module
 from vlsd.cli import main
@@ -677,3 +680,40 @@ def test_the_trip_fit_is_broadcast_between_windows(model_path: Path, tmp_path: P
     carried = [m for m in masses if m is not None]
     assert carried and abs(carried[-1] - 9300.0) < 0.015 * 9300.0
     assert masses[0] is None  # nothing known at the start
+
+
+@pytest.mark.parametrize("carried", ["good", "bad"])
+def test_a_grade_model_starts_from_the_offset_the_state_file_carried(
+    model_path: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture, carried: str
+) -> None:
+    """`grade_model:` takes the windows on grades once the accelerometer's offset is known: from
+    the state file at once (the grade otherwise takes 5 km), which keeps it for the next trip."""
+    graded = replace(DaemonConfig().pipeline_config(), grade_input=True)
+    grade = write_tiny_model(tmp_path / "grade.npz", graded)
+    frames, bias = hill_frames()
+    t0 = frames[0][0]
+    script = [(t - t0, to_message((t, can_id, data))) for t, can_id, data in frames]
+    offset = {"offset_mps2": bias, "distance_m": 50_000.0}
+    state = tmp_path / "s.json"
+    save_state(state, {"mass_kg": 9000.0, "accel_offset": offset if carried == "good" else [1]})
+    caplog.set_level(logging.INFO, logger="vlsd.daemon")
+    extra = {
+        "grade_model": str(grade),
+        "aggregation": {"min_windows": 1, "published_from": "network"},
+    }
+    bus = ScriptedBus(script, script[-1][0] + 0.5)
+    daemon, _ = run_scripted(model_path, tmp_path, bus, **extra)
+    assert daemon.session is not None
+    used = daemon.session.stats().grade_windows
+    saved = json.loads(state.read_text())
+    warned = [r.getMessage() for r in caplog.records if "accel_offset ignored" in r.getMessage()]
+    if carried == "good":
+        assert used > 0 and not warned
+        distance = saved["accel_offset"]["distance_m"]
+        assert distance > 50_000.0  # and on from there: the climb's grade weighs in by distance
+        climb = 9.81 * math.sin(math.atan(0.02)) * (distance - 50_000.0)
+        want = (bias * 50_000.0 + climb) / distance
+        assert saved["accel_offset"]["offset_mps2"] == pytest.approx(want, abs=0.001)
+    else:  # one line, the held mass kept, the grade model idle until the offset is known
+        assert used == 0 and len(warned) == 1 and "expected an object" in warned[0]
+        assert daemon.session.stats().published.mass_kg is not None

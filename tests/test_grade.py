@@ -3,7 +3,10 @@ the road, and the sixth column a network trained on roads reads."""
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import cast
@@ -26,9 +29,10 @@ from vlsd.pipeline.grade import GRADE_FEATURE, AccelOffset
 from vlsd.pipeline.signals import MeanSignal
 from vlsd.replay import run_replay
 from vlsd.session import Session, check_model
+from vlsd.sim.cycle import SpeedTrace
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.output import to_message, write_log
-from vlsd.sim.scenario import ManoeuvreRun
+from vlsd.sim.scenario import CycleRun, ManoeuvreRun
 
 G_MPS2 = 9.81
 
@@ -237,3 +241,32 @@ def test_the_bulk_path_gives_a_pair_the_same_windows(tmp_path: Path) -> None:
     assert difference(b.windows, a.windows) is None, difference(b.windows, a.windows)
     assert difference(bulk.stats(), stream.stats()) is None
     assert bulk.carried_offset() == stream.carried_offset()
+
+
+def test_replay_with_n4g_for_the_windows_on_hills(tmp_path: Path) -> None:
+    """`vlsd replay --grade-model N4g`: 10 min of pulls between 64 and 90 km/h on rolling hills
+    (+-1.5 % every 800 m); after 5 km the offset is known and N4g takes the windows N4 refuses
+    on the hills, and the published mass stays right."""
+    points = [(0.0, 0.0), (40.0, 80.0)]
+    for k in range(40, 560, 75):
+        points += [(k + 25.0, 90.0), (k + 45.0, 64.0), (k + 75.0, 90.0)]
+    t = np.arange(0.0, 600.0)
+    v = np.interp(t, [p[0] for p in points], [p[1] / 3.6 for p in points])
+    run = CycleRun(road_and_wind_spec(9000.0, 3, "hills:1.5:800", "calm"), SpeedTrace(t, v))
+    log = tmp_path / "hills.log"
+    write_log(log, list(run.frames()))
+    summaries = {}
+    for extra in ([], ["--grade-model", "N4g"]):
+        out = subprocess.run(
+            [sys.executable, "-m", "vlsd", "replay", str(log), "--json", *extra],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.splitlines()
+        summaries[bool(extra)] = json.loads(out[-1])
+    alone, pair = summaries[False], summaries[True]
+    assert alone["grade_windows"] == 0 and pair["grade_windows"] > 20
+    refused = alone["activation_rejections"]["on_grade"]
+    assert pair["activation_rejections"]["on_grade"] == refused - pair["grade_windows"]
+    assert pair["windows_used"] == alone["windows_used"] + pair["grade_windows"]
+    assert pair["mass_kg"] == pytest.approx(9000.0, rel=0.02)

@@ -98,6 +98,8 @@ class DaemonConfig:
     j1939: J1939Config = field(default_factory=J1939Config)
     truck: TruckConfig = field(default_factory=TruckConfig)
     model: str | None = None  # None: the model vlsd ships for truck.profile
+    # a model that reads the grade, for the windows `model` is refused on grades (N4g)
+    grade_model: str | None = None
     broadcast_period_s: float = 1.0  # CVW (the FMS standard uses 10 s)
     status_period_s: float = 1.0  # VLSD_STATUS
     state_file: str | None = DEFAULT_STATE_FILE  # None: no state kept
@@ -370,6 +372,7 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
     _check_calibration(truck)
 
     model = top.string("model", None, optional=True)
+    grade_model = top.string("grade_model", None, optional=True)
     broadcast_period_s = top.real("broadcast_period_s", 1.0, 0.1, 60.0)
     status_period_s = top.real("status_period_s", 1.0, 0.1, 60.0)
     state_file = top.string("state_file", DEFAULT_STATE_FILE, optional=True)
@@ -382,6 +385,7 @@ def parse_config(data: object, keys: list[str] | None = None) -> DaemonConfig:
         j1939=j1939,
         truck=truck,
         model=model,
+        grade_model=grade_model,
         broadcast_period_s=broadcast_period_s,
         status_period_s=status_period_s,
         state_file=state_file,

@@ -42,6 +42,7 @@ from typing import Any, TextIO
 
 import can
 
+from vlsd import models
 from vlsd.aggregate import Published
 from vlsd.bus import FRAME_COST_BYTES, BusHealth, kernel_drops, open_bus, set_receive_buffer
 from vlsd.calibration import EmptyTripWatch, calibration_for, file_digest
@@ -54,6 +55,7 @@ from vlsd.j1939.node import Node, NodeConfig, Tx
 from vlsd.model import load_model
 from vlsd.pipeline.config import wants_grade
 from vlsd.pipeline.core import groups_read
+from vlsd.pipeline.grade import MAX_CARRIED_M
 from vlsd.publish import (
     PGN_CVW,
     PGN_VLSD_SOURCES,
@@ -160,6 +162,27 @@ class _Stats:
     events: Counter[str] = field(default_factory=Counter)
 
 
+def _restore_offset(session: Session, state: dict[str, Any] | None, path: str | None) -> None:
+    """The accelerometer's offset the state file carried (vlsd.statefile) into a session whose
+    model reads the grade; one that cannot be an offset estimate is ignored with a warning."""
+    carried = None if state is None else state.get("accel_offset")
+    if carried is None or session.carried_offset() is None:
+        return
+    try:
+        if not isinstance(carried, dict):
+            raise ValueError(f"expected an object, but got {carried!r:.80}")
+        session.restore_offset(carried)
+    except ValueError as exc:
+        log.warning("state file %s: accel_offset ignored: %s", path, exc)
+        return
+    log.info(
+        "accelerometer offset %+.4f m/s2 over %.0f km from %s",
+        carried["offset_mps2"],
+        min(carried["distance_m"], MAX_CARRIED_M) / 1000.0,
+        path,
+    )
+
+
 class Daemon:
     """The daemon's loop. `bus` may be given (tests: a python-can `virtual` bus); otherwise it is
     opened from the configuration. `run` returns the exit status."""
@@ -219,6 +242,7 @@ class Daemon:
         cfg = self.config
         check_state_file(cfg.state_file)
         held: float | None = None
+        state = None
         if cfg.state_file is not None:
             existed = Path(cfg.state_file).exists()
             state = load_state(cfg.state_file)
@@ -250,9 +274,21 @@ class Daemon:
         if cfg.truck.calibration is not None and Path(cfg.truck.calibration).exists():
             calibration = calibration_for(cfg.truck.calibration, path, self.truck)
             log.info("calibration %s: %s", cfg.truck.calibration, calibration.values())
+        grade_model = None
+        if cfg.grade_model is not None:  # for the windows on grades (Session's grade_model)
+            grade_path = models.resolve(cfg.grade_model)
+            grade_model = load_model(str(grade_path))
+            check_model_profile(grade_model.metadata, self.truck, f"grade model {grade_path}")
         session = Session(
-            model, pipeline_config, cfg.aggregate_config(), held, calibration, self.truck.params
+            model,
+            pipeline_config,
+            cfg.aggregate_config(),
+            held,
+            calibration,
+            self.truck.params,
+            grade_model,
         )
+        _restore_offset(session, state, cfg.state_file)
         if cfg.truck.calibrate_when_empty and cfg.truck.calibration is not None:
             self._empty_watch = EmptyTripWatch(
                 cfg.truck.calibration,
@@ -511,7 +547,8 @@ class Daemon:
         self._save(p)
 
     def _save(self, p: Published) -> bool:
-        state = state_from_published(p, self.config.model_path().name)
+        offset = self.session.carried_offset() if self.session is not None else None
+        state = state_from_published(p, self.config.model_path().name, offset)
         if state is None or self.config.state_file is None:
             return False
         try:

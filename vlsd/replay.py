@@ -172,6 +172,7 @@ def summarise(
         "conditions": dict(stats.conditions),
         "warnings": list(stats.warnings),
         "mass_refused": dict(stats.mass_refused),
+        "grade_windows": stats.grade_windows,
     }
 
 

@@ -225,12 +225,14 @@ class Session:
         held_mass_kg: float | None = None,
         calibration: Calibration | None = None,
         truck: TruckParams = REFERENCE_TRUCK,
+        grade_model: LstmModel | None = None,
     ) -> Session:
         """Load the model file, refusing it if it does not fit the pipeline."""
         config = pipeline_config or PipelineConfig()
         model = load_model(str(path))
-        check_model(model, config.spec(), f"model {path}")
-        return cls(model, config, aggregate_config, held_mass_kg, calibration, truck)
+        if grade_model is None:  # a pair's models are checked against its own pipeline
+            check_model(model, config.spec(), f"model {path}")
+        return cls(model, config, aggregate_config, held_mass_kg, calibration, truck, grade_model)
 
     def feed(self, msg: can.Message) -> list[tuple[WindowEstimate, Published]]:
         """One message; per window the pipeline completed with it (usually none), that window's

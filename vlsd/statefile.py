@@ -5,6 +5,10 @@ A small JSON object:
     {"version": 1, "mass_kg": 9012.5, "spread_kg": 41.0, "t_s": 1765000123.4,
      "model": "N4.npz"}
 
+and, where the model reads the grade, "accel_offset": {"offset_mps2": ..., "distance_m": ...},
+the accelerometer's offset estimate (vlsd.pipeline.grade): the sensor's mounting, which the next
+trip starts from. One that cannot be an estimate is ignored with a warning, the mass kept.
+
 Reading never fails the caller: a missing file is simply no state, and one that cannot be used
 (over `MAX_STATE_BYTES`, not JSON, nested too deep, not an object, no `mass_kg` in
 (0, `MAX_MASS_KG`]) is set aside as `<name>.bad` with a warning and treated as no state, so a
@@ -146,17 +150,23 @@ def save_state(path: str | Path, state: dict[str, Any]) -> None:
             os.unlink(tmp)
 
 
-def state_from_published(published: Published, model: str) -> dict[str, Any] | None:
-    """The state to save for a converged estimate (None when there is nothing to keep)."""
+def state_from_published(
+    published: Published, model: str, accel_offset: dict[str, float] | None = None
+) -> dict[str, Any] | None:
+    """The state to save for a converged estimate (None when there is nothing to keep), with
+    the accelerometer's offset estimate where the grade is an input (Session.carried_offset)."""
     if published.state != "converged" or published.mass_kg is None:
         return None
-    return {
+    state: dict[str, Any] = {
         "mass_kg": published.mass_kg,
         "spread_kg": published.spread_kg,
         "t_s": published.t_s,
         "windows_used": published.windows_used,
         "model": model,
     }
+    if accel_offset is not None and accel_offset["distance_m"] > 0:
+        state["accel_offset"] = dict(accel_offset)
+    return state
 
 
 def held_mass_kg(state: dict[str, Any] | None) -> float | None:

@@ -28,7 +28,7 @@ from vlsd.calibration import calibration_for
 from vlsd.cli import add_command, add_truck_option, chosen_model, require_extra
 from vlsd.errors import UsageError, check_writable
 from vlsd.logs import log_format
-from vlsd.model.file import read_metadata
+from vlsd.model.file import load_model, read_metadata
 from vlsd.pipeline.config import ACCEL_SOURCES, GEARBOXES, PipelineConfig
 from vlsd.pipeline.signals import SOURCE_GROUPS, SOURCE_SIGNALS
 from vlsd.replay import Replay, read_truth, replay_log, window_record
@@ -48,6 +48,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", help="the log (format by suffix; .log/.txt by content)")
     p.add_argument(
         "--model", help=f"model file (default: the one vlsd ships for --truck; {models.DEFAULT})"
+    )
+    p.add_argument(
+        "--grade-model",
+        metavar="MODEL",
+        help=f"a model that reads the grade ({models.GRADE}, or a file) for the windows the "
+        "model refuses on grades; it takes them once the accelerometer's offset is known (5 km)",
     )
     add_truck_option(p)
     p.add_argument(
@@ -183,8 +189,18 @@ def _do_replay(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         aggregate = AggregateConfig(published_from=args.published_from, activation=activation)
+        grade_model = None
+        if args.grade_model is not None:
+            grade_path = models.resolve(args.grade_model)
+            grade_model = load_model(str(grade_path))
+            check_model_profile(grade_model.metadata, profile, f"grade model {grade_path}")
         session = Session.from_path(
-            model_path, config, aggregate, calibration=calibration, truck=profile.params
+            model_path,
+            config,
+            aggregate,
+            calibration=calibration,
+            truck=profile.params,
+            grade_model=grade_model,
         )
         report = Replay(args.file, fmt, config)
         bus = None
