@@ -152,6 +152,14 @@ def test_the_offset_is_carried_into_a_later_trip() -> None:
         later.tick(t, v, slope, s)
     assert later.distance_m == pytest.approx(26000.0, rel=0.01)
     assert later.value() == pytest.approx(0.03, abs=0.002)
+    climb = AccelOffset(0.1, 0.5)  # a trip up a long 2 % grade: it reads as offset, but
+    climb.restore({"offset_mps2": 0.03, "distance_m": 20000.0})
+    for t, v, slope, s in drive(offset=0.03, grade=2.0, hills_pct=0.0, km=6.0):
+        climb.tick(t, v, slope, s)
+    assert climb.value() == 0.03  # the trip's grade column keeps the offset carried in
+    grade_force = G_MPS2 * math.sin(math.atan(0.02))  # the next trip's is the distance's mean
+    want = (0.03 * 20000.0 + (0.03 + grade_force) * 6000.0) / 26000.0
+    assert climb.carried()["offset_mps2"] == pytest.approx(want, abs=0.003)
     far = AccelOffset(0.1, 0.5)
     far.restore({"offset_mps2": 0.01, "distance_m": 1e9})  # capped: a remount is relearned
     assert far.distance_m == grade_module.MAX_CARRIED_M and far.value() == pytest.approx(0.01)

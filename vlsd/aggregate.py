@@ -37,6 +37,13 @@ not jump to the fit alone the moment the two stop agreeing. A network trained on
 roads knows nothing of grades, and a window cannot tell a steady wind from mass: the fit says
 where the network may be believed. `bench/published.py` compares the rules on tuning cycles.
 
+A grade model. A network trained on flat roads refuses the windows on a grade (ON_GRADE); a
+session may pair it with a network that reads the grade (vlsd.pipeline.grade, N4g), whose
+estimate `add_window` then takes for such a window instead, where it has one (the grade known:
+the accelerometer's offset estimated). Every other reason still refuses the window, and the
+flat network keeps the windows it accepts: held out, it is the better of the two on the flat
+(README, "N4 with N4g on the grades").
+
 Bounds. Only a mass a truck can have, and one the model was trained for, is published:
 `AggregateConfig.mass_bounds_kg`, by default (`mass_bounds`) the model's trained mass range
 intersected with the truck's curb..maximum mass and widened by MASS_MARGIN (10 %) each way, for

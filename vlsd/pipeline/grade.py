@@ -62,6 +62,7 @@ class AccelOffset:
         "_v_prev",
         "_t_prev",
         "_late",
+        "_carried",
     )
 
     def __init__(self, dt: float, slope_lag_s: float, min_distance_m: float = MIN_DISTANCE_M):
@@ -75,6 +76,7 @@ class AccelOffset:
         self._kinetic = 0.0  # sum of d(v^2 / 2) between consecutive ticks
         self._v_prev = math.nan
         self._t_prev = -math.inf
+        self._carried = math.nan  # the offset earlier trips established (`restore`)
 
     def tick(self, t: float, speed: float, a_wheel: float, sensed: float) -> None:
         """One tick at t: the wheel speed, its slope and the accelerometer (NaN: not held
@@ -108,7 +110,9 @@ class AccelOffset:
     def restore(self, carried: dict[str, float]) -> None:
         """Start from an earlier trip's `carried` (at most MAX_CARRIED_M of it), as if that
         distance had been driven now; raises ValueError, one line, for values that cannot be an
-        offset estimate."""
+        offset estimate. Where it covers MIN_DISTANCE_M, `value` is that offset for the rest of
+        the trip: a trip's own grade (a long climb reads as offset) does not move it; the trip
+        adds to what is carried into the next (`carried`)."""
         offset, distance = carried.get("offset_mps2"), carried.get("distance_m")
         if not (
             isinstance(offset, int | float)
@@ -126,12 +130,16 @@ class AccelOffset:
         self._distance = distance
         self._sv = float(offset) * distance
         self._kinetic = 0.0
+        self._carried = float(offset) if distance >= self.min_distance_m else math.nan
 
     def value(self) -> float:
-        """The offset in m/s^2; NaN before MIN_DISTANCE_M, and where beyond MAX_OFFSET_MPS2."""
-        if self._distance < self.min_distance_m:
-            return math.nan
-        offset = (self._sv - self._kinetic) / self._distance
+        """The offset in m/s^2: the one carried from earlier trips, else this trip's; NaN
+        before MIN_DISTANCE_M, and where beyond MAX_OFFSET_MPS2."""
+        offset = self._carried
+        if offset != offset:  # NaN: nothing carried
+            if self._distance < self.min_distance_m:
+                return math.nan
+            offset = (self._sv - self._kinetic) / self._distance
         return offset if abs(offset) <= MAX_OFFSET_MPS2 else math.nan
 
 
