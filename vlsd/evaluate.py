@@ -13,7 +13,10 @@ constant grades and in head or tail wind. Each condition's hills (phase and wave
 are drawn from the evaluation seed offset by `ROAD_SEED_OFFSET`, so they are never those of a
 training run. Per condition: the T1-T6 table, and the *published* estimate as the daemon makes it
 (`Session`: the daemon's pipeline and gate, the model, the aggregation) over the whole cycle:
-when its first value came and its worst error at every moment after that.
+when its first value came and its worst error at every moment after that. An `Estimator` may
+pair a flat-road model with a grade model (`vlsd evaluate --grade-model`), and may start from
+the accelerometer's offset of a previous trip of the same truck (`--carried-offset`), as the
+daemon's state file carries it.
 """
 
 from __future__ import annotations
