@@ -55,7 +55,6 @@ from vlsd.j1939.node import Node, NodeConfig, Tx
 from vlsd.model import load_model
 from vlsd.pipeline.config import wants_grade
 from vlsd.pipeline.core import groups_read
-from vlsd.pipeline.grade import MAX_CARRIED_M
 from vlsd.publish import (
     PGN_CVW,
     PGN_VLSD_SOURCES,
@@ -175,10 +174,11 @@ def _restore_offset(session: Session, state: dict[str, Any] | None, path: str | 
     except ValueError as exc:
         log.warning("state file %s: accel_offset ignored: %s", path, exc)
         return
+    restored = session.carried_offset() or {}
     log.info(
         "accelerometer offset %+.4f m/s2 over %.0f km from %s",
-        carried["offset_mps2"],
-        min(carried["distance_m"], MAX_CARRIED_M) / 1000.0,
+        restored.get("offset_mps2", math.nan),
+        restored.get("distance_m", math.nan) / 1000.0,
         path,
     )
 
@@ -276,9 +276,7 @@ class Daemon:
             log.info("calibration %s: %s", cfg.truck.calibration, calibration.values())
         grade_model = None
         if cfg.grade_model is not None:  # for the windows on grades (Session's grade_model)
-            grade_path = models.resolve(cfg.grade_model)
-            grade_model = load_model(str(grade_path))
-            check_model_profile(grade_model.metadata, self.truck, f"grade model {grade_path}")
+            grade_model = models.load_grade_model(cfg.grade_model, self.truck)
         session = Session(
             model,
             pipeline_config,

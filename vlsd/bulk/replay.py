@@ -213,7 +213,7 @@ class BulkSession(Session):
         bulk = BulkPipeline(self.config)
         carried = self.carried_offset()  # restored before (`restore_offset`), or nothing yet
         self._pipeline = cast(Any, bulk)
-        if carried is not None and carried["distance_m"] > 0:
+        if carried is not None:
             self.restore_offset(carried)
         self._fit_rows = bulk.keep_fit_samples()
         events = bulk.prepare(frames)

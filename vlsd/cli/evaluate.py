@@ -117,9 +117,10 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         )
     grade_model = None
     if args.grade_model is not None:
-        grade_path = shipped.resolve(args.grade_model)
-        grade_model = (grade_path.stem, load_model(str(grade_path)))
-        check_model_profile(grade_model[1].metadata, truck, f"grade model {grade_path}")
+        grade_model = (
+            shipped.resolve(args.grade_model).stem,
+            shipped.load_grade_model(args.grade_model, truck),
+        )
     masses = test_masses(truck, args.mass_step_kg)
     result = evaluate_conditions(
         models,

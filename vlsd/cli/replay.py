@@ -28,7 +28,7 @@ from vlsd.calibration import calibration_for
 from vlsd.cli import add_command, add_truck_option, chosen_model, require_extra
 from vlsd.errors import UsageError, check_writable
 from vlsd.logs import log_format
-from vlsd.model.file import load_model, read_metadata
+from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import ACCEL_SOURCES, GEARBOXES, PipelineConfig
 from vlsd.pipeline.signals import SOURCE_GROUPS, SOURCE_SIGNALS
 from vlsd.replay import Replay, read_truth, replay_log, window_record
@@ -191,9 +191,7 @@ def _do_replay(args: argparse.Namespace) -> int:
         aggregate = AggregateConfig(published_from=args.published_from, activation=activation)
         grade_model = None
         if args.grade_model is not None:
-            grade_path = models.resolve(args.grade_model)
-            grade_model = load_model(str(grade_path))
-            check_model_profile(grade_model.metadata, profile, f"grade model {grade_path}")
+            grade_model = models.load_grade_model(args.grade_model, profile)
         session = Session.from_path(
             model_path,
             config,

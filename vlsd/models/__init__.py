@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 from vlsd.errors import DataError
 
@@ -33,6 +34,18 @@ def resolve(given: str) -> Path:
     if not path.exists() and given in shipped_names:
         return shipped(given)
     return path
+
+
+def load_grade_model(given: str, profile: Any) -> Any:
+    """The grade model a user named (`resolve`), refused (DataError, one line) if it was made
+    for another truck profile than `profile` (a vlsd.truck.profile.TruckProfile)."""
+    from vlsd.model.file import load_model
+    from vlsd.truck.profile import check_model_profile
+
+    path = resolve(given)
+    model = load_model(str(path))
+    check_model_profile(model.metadata, profile, f"grade model {path}")
+    return model
 
 
 def default_for(profile: str) -> Path:
