@@ -123,6 +123,48 @@ def test_numpy_equals_torch(hidden_sizes: list[int], window_len: int, n: int) ->
     assert model.predict_one(x[0]) == pytest.approx(mass_kg[0], abs=1e-9)
 
 
+def test_a_window_alone_and_in_a_batch_agree() -> None:
+    """The shipped model's gates run in float32 from a float64 product: each window's mass is the
+    same alone and among others, in batches of every size the bulk path makes (the streaming and
+    bulk replays publish equal masses, rounded to 0.1 kg), and within float32's rounding of the
+    float64 arithmetic."""
+    from vlsd import models
+
+    model = load_model(str(models.shipped()))
+    rng = np.random.default_rng(4)
+    low, high = model.feature_min, model.feature_max
+    x = rng.uniform(low, high, (70, model.window_len, model.n_features))
+    alone = np.array([model.predict_one(w) for w in x])
+    for size in (2, 3, 16, 64, 70):
+        batched = np.concatenate([model.predict(x[k : k + size]) for k in range(0, 70, size)])
+        assert np.max(np.abs(batched - alone)) < 1e-6, size
+    # the same recurrence in float64 throughout, written out plainly
+    ref = _float64_masses(model, x)
+    assert np.max(np.abs(alone - ref)) < 0.05  # kg (measured 0.002): float32 over 100 steps
+    assert np.ptp(alone) > 100.0  # the windows are told apart: the test can fail
+
+
+def _float64_masses(model: LstmModel, x: np.ndarray) -> np.ndarray:
+    """The seed paper's cell layer by layer in float64 (no fusing, no folding)."""
+    w = model.weights
+    span = np.where(model.feature_max > model.feature_min, model.feature_max - model.feature_min, 1)
+    seq = (x - model.feature_min) / span
+    for layer, hidden in enumerate(model.hidden_sizes, start=1):
+        w_ih, w_hh, b = (w[f"lstm{layer}.{k}"] for k in ("weight_ih", "weight_hh", "bias"))
+        h = np.zeros((len(x), hidden))
+        c = np.zeros((len(x), hidden))
+        out = []
+        for t in range(seq.shape[1]):
+            z = seq[:, t] @ w_ih.T + h @ w_hh.T + b
+            i, f, g, o = np.split(z, 4, axis=1)
+            c = c / (1 + np.exp(-f)) + np.tanh(g) / (1 + np.exp(-i))
+            h = np.tanh(c) / (1 + np.exp(-o))
+            out.append(h)
+        seq = np.stack(out, axis=1)
+    y = seq[:, -1] @ w["head.weight"][0] + w["head.bias"][0]
+    return model.target_min_kg + y * (model.target_max_kg - model.target_min_kg)
+
+
 def test_saturated_gates_equal_torch_without_overflow_warnings() -> None:
     """Weights so large that the gates' pre-activations pass +-709, where exp(-z) overflows: the
     sigmoids must come out 0 or 1 as torch's do, with no warning leaking out of the runtime."""

@@ -20,6 +20,15 @@ arithmetic, is the cost) the layers run as one fused recurrence of 9 numpy calls
   AMD EPYC: 26 us for exp of 4,096 values, 64-95 us for tanh). The cell's own tanh stays tanh
   (over 32 x 64 values the exp form, five calls, took 18 us against tanh's 40; over one window
   7 against 1). bench/inference.py has the figures;
+- the gates and the state in float32, as the network was trained (torch's default): on this
+  machine numpy's float32 exp is vectorised and 4 times faster than float64's (8,192 values: 23
+  against 102 us), float32 tanh 5 times. Each step's product stays float64 and is rounded to
+  float32 as the exp reads it, so a window's mass does not depend on the windows batched with it
+  (a float64 sum, rounded to 24 bits, comes out the same whatever order the BLAS kernel added
+  its terms in, but where the orders' sums straddle a float32 rounding boundary, about 1 value
+  in 10^8; the element-wise float32 functions do the same per element at any length): one
+  window alone and in a batch agree within the head's float64 rounding, as the streaming and
+  bulk replays must (tests/test_model.py; bench/inference.py has the figures);
 - the state sits next to the gates ([c | g | f | i | o], feature-major) so f*c and i*g are one
   multiply of two adjacent blocks;
 - the input min-max scaling and the target de-scaling are folded into the weights.
@@ -200,29 +209,36 @@ class LstmModel:
         reads = np.zeros((steps + 1, s + n_f + 1, n))
         reads[:t_len, s : s + n_f] = x.transpose(1, 2, 0)
         reads[:, -1] = 1.0
-        z = np.zeros((5 * s, n))  # [c | g | f | i | o]
-        prod = np.empty((2 * s, n))
-        tanh_c = np.empty((s, n))
+        f4 = np.float32
+        z = np.zeros((5 * s, n), f4)  # [c | g | f | i | o]
+        pre = np.empty((4 * s, n))  # the gates' pre-activations, float64 as the product gives them
+        prod = np.empty((2 * s, n), f4)
+        tanh_c = np.empty((s, n), f4)
         c, gates, g = z[:s], z[s:], z[s : 2 * s]
         c_g, f_i, o = z[: 2 * s], z[2 * s : 4 * s], z[4 * s :]
         fc, ig = prod[:s], prod[s:]
-        one = np.ones((4 * s, n))  # arrays, not Python floats: cheaper per call
+        one = np.ones((4 * s, n), f4)  # arrays, not Python floats: cheaper per call
         numerator = one.copy()
         numerator[:s] = 2.0  # [2 | 1 | 1 | 1]: g = 2 sigmoid(2 z) - 1, then f, i, o
         fused = self._fused
+        one_g = one[:s]
         dot, tanh, exp, multiply, add = np.dot, np.tanh, np.exp, np.multiply, np.add  # local:
         divide, subtract = np.divide, np.subtract  # each is looked up ~900 times a call
-        with np.errstate(over="ignore"):  # exp(-z) -> inf below z = -709: its sigmoid is 0
+        # outputs passed by position: a keyword costs more per call, as does exp's own cast
+        # (exp(pre, out=gates, dtype=float32) took 3.0 us on one window's 128 values, the
+        # assignment and a float32 exp 1.5 us, a float64 exp 2.1 us)
+        with np.errstate(over="ignore"):  # exp(-z) -> inf below z = -88: its sigmoid is 0
             for k, (read, h) in enumerate(zip(reads[:-1], reads[1:, :s], strict=True)):
-                dot(fused, read, out=gates)
-                exp(gates, out=gates)
-                add(gates, one, out=gates)
-                divide(numerator, gates, out=gates)  # [2 sigmoid(2 z_g) | f | i | o]
-                subtract(g, one[:s], out=g)  # g = tanh(z_g)
-                multiply(c_g, f_i, out=prod)  # [c * f | g * i]
-                add(fc, ig, out=c)
-                tanh(c, out=tanh_c)
-                multiply(o, tanh_c, out=h)  # h_k, written where step k + 1 reads it
+                dot(fused, read, pre)
+                gates[...] = pre  # rounded to float32 here, whatever order the product took
+                exp(gates, gates)
+                add(gates, one, gates)
+                divide(numerator, gates, gates)  # [2 sigmoid(2 z_g) | f | i | o]
+                subtract(g, one_g, g)  # g = tanh(z_g)
+                multiply(c_g, f_i, prod)  # [c * f | g * i]
+                add(fc, ig, c)
+                tanh(c, tanh_c)
+                multiply(o, tanh_c, h)  # h_k (float32, exactly), where step k + 1 reads it
                 if k < n_layers - 1:  # layers above k have not started: keep their state at 0
                     h[self._offsets[k + 1] :] = 0.0
                     c[self._offsets[k + 1] :] = 0.0
