@@ -22,7 +22,7 @@ from vlsd.bulk.replay import BulkSession, difference, replay_bulk
 from vlsd.config import DaemonConfig
 from vlsd.dataset import road_and_wind_spec
 from vlsd.errors import DataError
-from vlsd.model import load_model
+from vlsd.model import LstmModel, load_model
 from vlsd.pipeline import FEATURES, Pipeline, PipelineConfig
 from vlsd.pipeline import grade as grade_module
 from vlsd.pipeline.grade import GRADE_FEATURE, AccelOffset
@@ -182,14 +182,25 @@ def paired_sessions(tmp_path: Path, session_type: type[Session] = Session):
     flat = load_model(str(models.shipped()))
     config = PipelineConfig.for_model(flat.metadata)
     graded = replace(config, grade_input=True)
-    grade = load_model(
-        str(write_tiny_model(tmp_path / "grade.npz", graded, **{"gate": flat.metadata["gate"]}))
-    )
-    return (
-        session_type(flat, config, grade_model=grade),
+    path = write_tiny_model(tmp_path / "grade.npz", graded, **{"gate": flat.metadata["gate"]})
+    return (  # the grade model loaded twice: the pair's calls counted apart (count_windows)
+        session_type(flat, config, grade_model=load_model(str(path))),
         Session(flat, config),
-        Session(grade, graded),
+        Session(load_model(str(path)), graded),
     )
+
+
+def count_windows(model: LstmModel) -> list[int]:
+    """The number of windows of each of `model`'s calls from now on."""
+    calls: list[int] = []
+    predict = model.predict
+
+    def counted(windows: np.ndarray) -> np.ndarray:
+        calls.append(len(windows))
+        return predict(windows)
+
+    model.predict = counted  # type: ignore[method-assign]
+    return calls
 
 
 def test_a_grade_model_paired_with_n4_takes_its_windows_on_grades(tmp_path: Path) -> None:
@@ -197,6 +208,8 @@ def test_a_grade_model_paired_with_n4_takes_its_windows_on_grades(tmp_path: Path
     pair, flat, grade = paired_sessions(tmp_path)
     for s in (pair, grade):
         s.restore_offset({"offset_mps2": bias, "distance_m": 50_000.0})
+    assert pair.grade_model is not None
+    asked = count_windows(pair.grade_model)
     got = {}
     for f in frames:
         msg = to_message(f)
@@ -207,6 +220,7 @@ def test_a_grade_model_paired_with_n4_takes_its_windows_on_grades(tmp_path: Path
     on_grade = [k for k, w in enumerate(got["flat"]) if w.reason == ON_GRADE]
     assert on_grade and pair.stats().grade_windows == len(on_grade)
     assert flat.stats().grade_windows == 0
+    assert asked == [1] * len(on_grade)  # the grade model ran on those windows alone
     for k, w in enumerate(got["pair"]):
         if k in on_grade:  # the grade model's mass, used
             assert w.reason is None and w.mass_kg == got["grade"][k].mass_kg
@@ -244,8 +258,11 @@ def test_the_bulk_path_gives_a_pair_the_same_windows(tmp_path: Path) -> None:
     bulk = cast(BulkSession, paired_sessions(tmp_path, BulkSession)[0])
     for s in (stream, bulk):
         s.restore_offset({"offset_mps2": bias, "distance_m": 50_000.0})
+    assert bulk.grade_model is not None
+    asked = count_windows(bulk.grade_model)
     a, b = run_replay(log, stream), replay_bulk(log, bulk)
     assert stream.stats().grade_windows > 0
+    assert sum(asked) == stream.stats().grade_windows  # in batches, the windows on grades alone
     assert difference(b.windows, a.windows) is None, difference(b.windows, a.windows)
     assert difference(bulk.stats(), stream.stats()) is None
     assert bulk.carried_offset() == stream.carried_offset()

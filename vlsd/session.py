@@ -17,7 +17,7 @@ from typing import Any
 import can
 import numpy as np
 
-from vlsd.aggregate import AggregateConfig, Aggregator, Published, mass_bounds
+from vlsd.aggregate import ON_GRADE, AggregateConfig, Aggregator, Published, mass_bounds
 from vlsd.calibration import Calibration
 from vlsd.errors import DataError
 from vlsd.model import LstmModel, load_model
@@ -290,10 +290,19 @@ class Session:
             self._estimate(
                 window,
                 self._window_mass(self.model, self.main_inputs(window.x)),
-                math.nan if grade is None else self._window_mass(grade, window.x),
+                self._window_mass(grade, window.x)
+                if grade is not None and self.on_grade(window)
+                else math.nan,
             )
             for window in windows
         ]
+
+    def on_grade(self, window: Window) -> bool:
+        """Whether the activation rule refuses this window for its grade alone: the windows a
+        grade model's mass is worked out for (the rule reads the window only, so no other
+        window can take that mass)."""
+        rule = self._aggregator.config.activation
+        return rule.accepts(window.x, window.aux, self._observe_dt) == ON_GRADE
 
     def main_inputs(self, x: np.ndarray) -> np.ndarray:
         """A window's columns that `model` reads (all but the grade, where a grade model is

@@ -179,9 +179,10 @@ class BulkSession(Session):
         windows = [w for w in queue if isinstance(w, Window)]
         mass = iter(masses(self.model, [self.main_inputs(w.x) for w in windows]))
         grade = self.grade_model
-        grade_mass = iter(
-            [math.nan] * len(windows) if grade is None else masses(grade, [w.x for w in windows])
-        )
+        on_grade = [] if grade is None else [w for w in windows if self.on_grade(w)]
+        found = [] if grade is None else masses(grade, [w.x for w in on_grade])
+        grade_of = {id(w): m for w, m in zip(on_grade, found, strict=True)}
+        grade_mass = (grade_of.get(id(w), math.nan) for w in windows)
         out = []
         for item in queue:
             if isinstance(item, Window):
