@@ -9,7 +9,7 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
-from typing import cast
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -268,30 +268,67 @@ def test_the_bulk_path_gives_a_pair_the_same_windows(tmp_path: Path) -> None:
     assert bulk.carried_offset() == stream.carried_offset()
 
 
-def test_replay_with_n4g_for_the_windows_on_hills(tmp_path: Path) -> None:
-    """`vlsd replay --grade-model N4g`: 10 min of pulls between 64 and 90 km/h on rolling hills
-    (+-1.5 % every 800 m); after 5 km the offset is known and N4g takes the windows N4 refuses
-    on the hills, and the published mass stays right."""
+@pytest.fixture(scope="module")
+def hills_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """10 min of pulls between 64 and 90 km/h on rolling hills (+-1.5 % every 800 m), 9 t."""
     points = [(0.0, 0.0), (40.0, 80.0)]
     for k in range(40, 560, 75):
         points += [(k + 25.0, 90.0), (k + 45.0, 64.0), (k + 75.0, 90.0)]
     t = np.arange(0.0, 600.0)
     v = np.interp(t, [p[0] for p in points], [p[1] / 3.6 for p in points])
     run = CycleRun(road_and_wind_spec(9000.0, 3, "hills:1.5:800", "calm"), SpeedTrace(t, v))
-    log = tmp_path / "hills.log"
+    log = tmp_path_factory.mktemp("hills") / "hills.log"
     write_log(log, list(run.frames()))
-    summaries = {}
-    for extra in ([], ["--grade-model", "N4g"]):
-        out = subprocess.run(
-            [sys.executable, "-m", "vlsd", "replay", str(log), "--json", *extra],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.splitlines()
-        summaries[bool(extra)] = json.loads(out[-1])
-    alone, pair = summaries[False], summaries[True]
+    return log
+
+
+def replay_summary(log: Path, *extra: str) -> dict[str, Any]:
+    """`vlsd replay LOG --json`'s summary line."""
+    out = subprocess.run(
+        [sys.executable, "-m", "vlsd", "replay", str(log), "--json", *extra],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.splitlines()
+    summary: dict[str, Any] = json.loads(out[-1])
+    return summary
+
+
+def test_replay_with_n4g_for_the_windows_on_hills(hills_log: Path) -> None:
+    """`vlsd replay --grade-model N4g` on the hills: after 5 km the offset is known and N4g
+    takes the windows N4 refuses on the hills, and the published mass stays right."""
+    alone, pair = replay_summary(hills_log), replay_summary(hills_log, "--grade-model", "N4g")
     assert alone["grade_windows"] == 0 and pair["grade_windows"] > 20
     refused = alone["activation_rejections"]["on_grade"]
     assert pair["activation_rejections"]["on_grade"] == refused - pair["grade_windows"]
     assert pair["windows_used"] == alone["windows_used"] + pair["grade_windows"]
     assert pair["mass_kg"] == pytest.approx(9000.0, rel=0.02)
+
+
+@pytest.mark.parametrize("reader", ["bulk", "stream"])
+def test_fleet_replay_pairs_as_replay_does(hills_log: Path, tmp_path: Path, reader: str) -> None:
+    """`vlsd fleet replay --grade-model N4g`: the trip's mass and windows are `vlsd replay
+    --grade-model N4g`'s, N4g's windows among them."""
+    pq = pytest.importorskip("pyarrow.parquet")
+    from vlsd.cli import main
+
+    pair = replay_summary(hills_log, "--grade-model", "N4g")
+    out = tmp_path / "trips.parquet"
+    args = ["fleet", "replay", str(hills_log), "-o", str(out), "--reader", reader]
+    assert main([*args, "--grade-model", "N4g", "--no-progress"]) == 0
+    (row,) = pq.read_table(out).to_pylist()
+    assert row["status"] == "ok" and row["mass_kg"] == pair["mass_kg"]
+    assert row["windows_used"] == pair["windows_used"] > replay_summary(hills_log)["windows_used"]
+
+
+def test_fleet_replay_refuses_a_grade_model_that_does_not_read_the_grade(
+    hills_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("pyarrow")
+    from vlsd.cli import main
+
+    out = tmp_path / "trips.parquet"
+    code = main(["fleet", "replay", str(hills_log), "-o", str(out), "--grade-model", "N4"])
+    err = capsys.readouterr().err.strip()
+    assert code != 0 and not out.exists()
+    assert "grade model" in err and "expected features" in err and "\n" not in err, err

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -104,8 +104,7 @@ class _Trips:
 def bulk_log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
     """`log_trips` on the bulk path: the same rows."""
     try:
-        opened = BulkSession.from_path(job.model_path, job.config, job.aggregate, truck=job.truck)
-        session = cast(BulkSession, opened)
+        session = job.session(BulkSession)
         frames, _ = read_frames(path, Counter())
         watch = _Watch(session)
         t = frames.t

@@ -15,6 +15,7 @@ import importlib.util
 import time
 from typing import Any
 
+from vlsd import models
 from vlsd.aggregate import PUBLISHED_FROM
 from vlsd.cli import COMMANDS, add_truck_option, chosen_model
 from vlsd.errors import UsageError, check_writable
@@ -57,6 +58,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--plots", metavar="DIR", help="a PNG per truck (mass per trip over time)")
     r.add_argument("--model", help="model file (default: the one vlsd ships for --truck)")
     r.add_argument(
+        "--grade-model",
+        metavar="MODEL",
+        help=f"a model that reads the grade ({models.GRADE}, or a file) for the windows the "
+        "model refuses on grades, as vlsd replay --grade-model",
+    )
+    r.add_argument(
         "--reader",
         choices=("bulk", "stream"),
         default="bulk",
@@ -84,9 +91,15 @@ def _workers(text: str) -> int:
     return n
 
 
-def _job(model: str | None, published_from: str | None = None, truck: str | None = None) -> Any:
+def _job(
+    model: str | None,
+    published_from: str | None = None,
+    truck: str | None = None,
+    grade_model: str | None = None,
+) -> Any:
     """What every task needs: the model (checked against the truck profile), the pipeline's
-    settings, the publishing rule and the profile's truck."""
+    settings, the publishing rule, the profile's truck and the grade model paired with the
+    model (checked here, once, as each task's session will: DataError, one line)."""
     from vlsd.aggregate import AggregateConfig
     from vlsd.fleet.trips import FleetJob
     from vlsd.model.file import read_metadata
@@ -102,7 +115,15 @@ def _job(model: str | None, published_from: str | None = None, truck: str | None
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     aggregate = None if published_from is None else AggregateConfig(published_from=published_from)
-    return FleetJob(path, config, aggregate, profile.params)
+    grade_path = None
+    if grade_model is not None:
+        from vlsd.model import load_model
+        from vlsd.session import Session
+
+        grade = models.load_grade_model(grade_model, profile)
+        Session(load_model(str(path)), config, aggregate, grade_model=grade)  # refuses a misfit
+        grade_path = str(models.resolve(grade_model))
+    return FleetJob(path, config, aggregate, profile.params, grade_path)
 
 
 def _task(reader: str) -> Any:
@@ -142,7 +163,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     if not logs:
         raise UsageError(f"expected logs, but {' '.join(args.paths)} names none")
     masses = Masses(args.masses)
-    job = _job(args.model, args.published_from, args.truck)
+    job = _job(args.model, args.published_from, args.truck, args.grade_model)
     max_laden_kg = args.max_laden_kg
     if max_laden_kg is None:  # the profile's
         max_laden_kg = job.truck.max_laden_mass_kg

@@ -30,7 +30,7 @@ import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import can
 
@@ -38,10 +38,13 @@ from vlsd.aggregate import AggregateConfig, Published
 from vlsd.j1939.codec import Codec
 from vlsd.j1939.ids import PGN_ADDRESS_CLAIMED, PGN_TP_CM, PGN_TP_DT
 from vlsd.j1939.tp import BamReassembler
+from vlsd.model import load_model
 from vlsd.pipeline.config import PipelineConfig
 from vlsd.replay import Replay, explain, finite_round, replay_log
 from vlsd.session import PowerCycles, Session, SessionStats
 from vlsd.truck import REFERENCE_TRUCK, TruckParams
+
+S = TypeVar("S", bound=Session)
 
 STOP_CHECK_S = 1.0  # frame time between looks at the session's loading-stop count
 MIN_TRIP_M = 10.0  # a trip shorter than this, without a window, is a standstill: no trip
@@ -61,6 +64,17 @@ class FleetJob:
     config: PipelineConfig
     aggregate: AggregateConfig | None = None  # None: the daemon's default
     truck: TruckParams = REFERENCE_TRUCK  # the profile's truck (the trip fit's driveline)
+    grade_model_path: str | None = None  # a model that reads the grade, paired (Session)
+
+    def session(self, kind: type[S]) -> S:
+        """A new session of `kind` (Session or the bulk path's) for one log."""
+        grade = None if self.grade_model_path is None else load_model(self.grade_model_path)
+        return cast(
+            S,
+            kind.from_path(
+                self.model_path, self.config, self.aggregate, truck=self.truck, grade_model=grade
+            ),
+        )
 
 
 def name_label(name: int) -> str:
@@ -244,7 +258,7 @@ def log_trips(path: str, job: FleetJob) -> list[dict[str, Any]]:
     """The trip rows of one log (the columns of `vlsd.fleet.table` that a log decides); one
     failed row when it cannot be read."""
     try:
-        session = Session.from_path(job.model_path, job.config, job.aggregate, truck=job.truck)
+        session = job.session(Session)
         report = Replay.of(path, job.config)
         watch = _Watch(session)
         for estimate, published in replay_log(report, session, watch.through):
