@@ -109,14 +109,15 @@ def test_main_rejection_counts_only_what_came_since_the_last_snapshot() -> None:
 
 def test_the_dbc_value_table_names_every_code_and_implausible_reasons_send_13() -> None:
     """VlsdMainRejection is 4 bits: 0-12 the named reasons, 13 "other", 14/15 error / not
-    available. The implausible reasons (no room left for a code of their own) send 13."""
+    available. The implausible reasons and a window on a grade (no room left for a code of their
+    own) send 13."""
     db = cantools.database.load_file(str(default_dbc_path()), strict=True)
     signal = db.get_message_by_name("VLSD_STATUS").get_signal_by_name("VlsdMainRejection")
     choices = {code: str(name) for code, name in signal.choices.items()}
     named = {code: reason.replace("_", " ") for reason, code in WIRE_CODES.items() if reason}
     assert {c: n for c, n in choices.items() if 1 <= c <= 12} == named
-    assert choices[13] == "other or implausible" and choices[15] == "not available"
-    for reason in ("implausible:accel_mps2", "implausible:current_gear"):
+    assert choices[13] == "other, implausible or on grade" and choices[15] == "not available"
+    for reason in ("implausible:accel_mps2", "implausible:current_gear", "window_on_grade"):
         assert rejection_code(reason) == REJECTION_OTHER == 13
     assert main_rejection({"implausible:current_gear": 5, "braking": 4}, 0) == 13
     decoded = Codec.default().decode(

@@ -99,7 +99,8 @@ def mass_bounds(
 # (vlsd.publish); `ActivationRule.accepts` tests "invalid" first.
 ACTIVATION_REASONS = ("pedal_low", "accel_low", "pedal_released", "invalid")
 # A window on a grade (the accelerometer against the wheel speed's slope) for a network trained
-# on flat roads; VlsdMainRejection has no code left for it: 13, "other" (vlsd.publish).
+# on flat roads; VlsdMainRejection has no code left for it: 13, "other, implausible or on grade"
+# (vlsd.publish).
 ON_GRADE = "on_grade"
 
 

@@ -33,7 +33,10 @@ REJECTION_CODES: Mapping[str, int] = {
     **{reason: 1 + k for k, reason in enumerate(REASONS)},
     **{WINDOW_PREFIX + reason: 1 + len(REASONS) + k for k, reason in enumerate(ACTIVATION_REASONS)},
 }
-REJECTION_OTHER = 13  # a reason missing from the table: today the "implausible:*" ones
+# a reason missing from the table: today the "implausible:*" ones and a window on a grade (14
+# and 15 are the 4-bit field's error and not-available codes, J1939-71; the frame has no spare
+# bit for a wider field)
+REJECTION_OTHER = 13
 REJECTION_NOT_AVAILABLE = 15  # no sample evaluated since the last status frame
 assert max(REJECTION_CODES.values()) < REJECTION_OTHER, "VlsdMainRejection is 4 bits"
 
