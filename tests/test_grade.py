@@ -17,7 +17,7 @@ from support import write_tiny_model
 from test_pipeline import CRUISE, traffic
 
 from vlsd import models
-from vlsd.aggregate import ON_GRADE
+from vlsd.aggregate import ON_GRADE, ActivationRule
 from vlsd.bulk.replay import BulkSession, difference, replay_bulk
 from vlsd.config import DaemonConfig
 from vlsd.dataset import road_and_wind_spec
@@ -81,6 +81,28 @@ def test_offset_is_the_distance_weighted_mean_over_hills() -> None:
     for t, v, slope, s in drive(offset=0.03, km=6.0):
         uncounted.tick(t, math.nan if t < 60 else v, 0.8 if t < 120 else slope, s)
     assert uncounted.distance_m == pytest.approx(6000.0 - 120 * 20.0, rel=0.05)
+
+
+def test_the_grade_rule_takes_off_a_known_offset() -> None:
+    """A window on the flat whose accelerometer reads 0.08 m/s2 high looks like a 0.8 % grade:
+    refused for it while the offset is not known, taken once it is; a real 1 % grade is still
+    refused."""
+    rule = ActivationRule()
+    t = np.arange(100) * 0.1
+    accel = 0.2
+    x = np.zeros((100, len(FEATURES)))
+    x[:, FEATURES.index("speed_mps")] = 20.0 + accel * t
+    x[:, FEATURES.index("accel_mps2")] = accel
+    x[:, FEATURES.index("pedal_pct")] = 60.0
+
+    def sensed(grade_pct: float) -> np.ndarray:
+        g = 9.80665 * math.sin(math.atan(grade_pct / 100.0))
+        return np.column_stack([np.full(100, accel), np.full(100, accel + g + 0.08)])
+
+    assert rule.accepts(x, sensed(0.0)) == ON_GRADE
+    assert rule.accepts(x, sensed(0.0), offset_mps2=0.08) is None
+    assert rule.accepts(x, sensed(1.0), offset_mps2=0.08) == ON_GRADE
+    assert rule.accepts(x, sensed(-1.0), offset_mps2=0.08) == ON_GRADE
 
 
 def test_a_constant_grade_reads_as_offset_and_a_large_one_is_not_taken() -> None:

@@ -132,7 +132,8 @@ class ActivationRule:
     max_pedal_release_pct: float = 40.0
     # the grade the window's accelerometer senses beyond the wheel speed's slope, mean over the
     # window, in %: a network trained on flat roads is not used beyond it (inf: never refused;
-    # no accelerometer: not checked). 0.5 % is 0.05 m/s2, above an accelerometer's offset.
+    # no accelerometer: not checked). 0.5 % is 0.05 m/s2, above an accelerometer's offset; where
+    # the pipeline knows the offset (a grade input: a pair, vlsd.session), it is taken off first.
     max_grade_pct: float = 0.5
 
     def __post_init__(self) -> None:
@@ -148,11 +149,17 @@ class ActivationRule:
             )
 
     def accepts(
-        self, x: np.ndarray, aux: np.ndarray | None = None, dt_s: float = 0.1
+        self,
+        x: np.ndarray,
+        aux: np.ndarray | None = None,
+        dt_s: float = 0.1,
+        offset_mps2: float = math.nan,
     ) -> str | None:
         """None if window `x` (T, F in FEATURES order, then any further input such as the
         grade; samples `dt_s` apart; `aux`: the pipeline's accelerations,
-        vlsd.pipeline.windows.AUX) may be used, else the reason why not."""
+        vlsd.pipeline.windows.AUX) may be used, else the reason why not. `offset_mps2`: the
+        accelerometer's offset where it is known (vlsd.pipeline.grade), taken off what it
+        senses before the grade is judged."""
         if x.ndim != 2 or x.shape[1] < len(FEATURES) or x.shape[0] < 1:
             raise ValueError(
                 f"Expected a window of shape (T, {len(FEATURES)} or more), but got {x.shape}."
@@ -175,6 +182,8 @@ class ActivationRule:
             if sensed_finite:
                 speed = x[:, _SPEED]
                 mean_accel = float(speed[-1] - speed[0]) / ((len(x) - 1) * dt_s)
+                if offset_mps2 == offset_mps2:  # known (not NaN)
+                    sensed_mean -= offset_mps2
                 grade_pct = 100.0 * (sensed_mean - mean_accel) / GRAVITY_MPS2
                 if abs(grade_pct) > self.max_grade_pct:
                     return ON_GRADE
@@ -315,13 +324,15 @@ class Aggregator:
         aux: np.ndarray | None = None,
         dt_s: float = 0.1,
         grade_mass_kg: float = math.nan,
+        offset_mps2: float = math.nan,
     ) -> bool:
-        """Offer one window and its estimate (`aux`, `dt_s`: ActivationRule.accepts); True if
-        the activation rule let it in. `grade_mass_kg`: a model's that reads the grade, taken
-        instead (`last_on_grade`) where the window is refused only for its grade."""
+        """Offer one window and its estimate (`aux`, `dt_s`, `offset_mps2`:
+        ActivationRule.accepts); True if the activation rule let it in. `grade_mass_kg`: a
+        model's that reads the grade, taken instead (`last_on_grade`) where the window is
+        refused only for its grade."""
         self.windows_seen += 1
         self._t_s = t_end_s
-        reason = self.config.activation.accepts(x, aux, dt_s)
+        reason = self.config.activation.accepts(x, aux, dt_s, offset_mps2)
         self.last_on_grade = reason == ON_GRADE and math.isfinite(grade_mass_kg)
         if self.last_on_grade:
             reason, mass_kg = None, grade_mass_kg

@@ -302,7 +302,8 @@ class Session:
         grade model's mass is worked out for (the rule reads the window only, so no other
         window can take that mass)."""
         rule = self._aggregator.config.activation
-        return rule.accepts(window.x, window.aux, self._observe_dt) == ON_GRADE
+        accepts = rule.accepts(window.x, window.aux, self._observe_dt, window.offset_mps2)
+        return accepts == ON_GRADE
 
     def main_inputs(self, x: np.ndarray) -> np.ndarray:
         """A window's columns that `model` reads (all but the grade, where a grade model is
@@ -325,7 +326,13 @@ class Session:
         aggregator (the trip fit has its samples)."""
         agg = self._aggregator
         used = agg.add_window(
-            window.t_end_s, mass_kg, window.x, window.aux, self._observe_dt, grade_mass_kg
+            window.t_end_s,
+            mass_kg,
+            window.x,
+            window.aux,
+            self._observe_dt,
+            grade_mass_kg,
+            window.offset_mps2,
         )
         if used and agg.last_on_grade:
             mass_kg = grade_mass_kg

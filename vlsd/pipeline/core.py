@@ -238,7 +238,8 @@ class Pipeline:
         if window is not None:
             self._windows += 1
             if self._offset is not None:
-                window.x = grade_column(window.x, window.aux, self._offset.value())
+                window.offset_mps2 = self._offset.value()
+                window.x = grade_column(window.x, window.aux, window.offset_mps2)
         return window
 
     def reset(self) -> None:

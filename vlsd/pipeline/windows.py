@@ -28,6 +28,8 @@ class Window:
     x: np.ndarray
     flags: frozenset[str] = frozenset()  # flag-only gate reasons met inside the window
     aux: np.ndarray | None = None
+    # the accelerometer's offset the grade column was made with (m/s2; NaN: none, or not known)
+    offset_mps2: float = math.nan
 
 
 class Grid:
