@@ -9,7 +9,8 @@ The cell is the one of the seed paper, eqs. (14)-(18):
     c_t = f * c_{t-1} + i * g,  h_t = o * tanh(c_t)
 
 For speed on one window (the daemon's case: about 100 steps, where numpy's per-call overhead, not
-arithmetic, is the cost) the layers run as one fused recurrence of 9 numpy calls per step:
+arithmetic, is the cost) the layers run as one fused recurrence of 9 numpy calls and a cast per
+step:
 - layer l handles time step k - l at step k (a wavefront), so T time steps of K layers take
   T + K - 1 steps of one small matrix product instead of K * T;
 - each step's product reads [h_{k-1}; x_k; 1] from one buffer, so inputs and biases come in with
