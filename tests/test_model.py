@@ -140,7 +140,7 @@ def test_a_window_alone_and_in_a_batch_agree() -> None:
         assert np.max(np.abs(batched - alone)) < 1e-6, size
     # the same recurrence in float64 throughout, written out plainly
     ref = _float64_masses(model, x)
-    assert np.max(np.abs(alone - ref)) < 0.05  # kg (measured 0.002): float32 over 100 steps
+    assert np.max(np.abs(alone - ref)) < 0.05  # kg (measured 0.0023): float32 over 100 steps
     assert np.ptp(alone) > 100.0  # the windows are told apart: the test can fail
 
 
