@@ -159,7 +159,9 @@ def trained_on_flat_roads(model: LstmModel) -> bool:
     return conditions == "flat"
 
 
-def _paired(model: LstmModel, grade_model: LstmModel, config: PipelineConfig) -> PipelineConfig:
+def paired_config(
+    model: LstmModel, grade_model: LstmModel, config: PipelineConfig
+) -> PipelineConfig:
     """The pipeline for `model` (trained on flat roads) with `grade_model` (one that reads the
     grade) for its windows on grades: `config` with the grade input, both models checked
     against it (DataError, one line)."""
@@ -188,7 +190,7 @@ class Session:
     ) -> None:
         config = pipeline_config or PipelineConfig()
         if grade_model is not None:
-            config = _paired(model, grade_model, config)
+            config = paired_config(model, grade_model, config)
         # again after from_path: cheap, and Session(model) too
         check_model(model, (replace(config, grade_input=False) if grade_model else config).spec())
         self.model = model

@@ -179,9 +179,11 @@ class BulkSession(Session):
         windows = [w for w in queue if isinstance(w, Window)]
         mass = iter(masses(self.model, [self.main_inputs(w.x) for w in windows]))
         grade = self.grade_model
-        on_grade = [] if grade is None else [w for w in windows if self.on_grade(w)]
-        found = [] if grade is None else masses(grade, [w.x for w in on_grade])
-        grade_of = {id(w): m for w, m in zip(on_grade, found, strict=True)}
+        grade_of: dict[int, float] = {}  # by window, where the grade model's mass is needed
+        if grade is not None:
+            on_grade = [w for w in windows if self.on_grade(w)]
+            found = masses(grade, [w.x for w in on_grade])
+            grade_of = {id(w): m for w, m in zip(on_grade, found, strict=True)}
         grade_mass = (grade_of.get(id(w), math.nan) for w in windows)
         out = []
         for item in queue:

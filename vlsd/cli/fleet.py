@@ -116,13 +116,13 @@ def _job(
         raise UsageError(str(exc)) from None
     aggregate = None if published_from is None else AggregateConfig(published_from=published_from)
     grade_path = None
-    if grade_model is not None:
+    if grade_model is not None:  # the pair's own check, as each task's session makes it
         from vlsd.model import load_model
-        from vlsd.session import Session
+        from vlsd.session import paired_config
 
-        grade = models.load_grade_model(grade_model, profile)
-        Session(load_model(str(path)), config, aggregate, grade_model=grade)  # refuses a misfit
         grade_path = str(models.resolve(grade_model))
+        grade = models.load_grade_model(grade_path, profile)
+        paired_config(load_model(str(path)), grade, config)
     return FleetJob(path, config, aggregate, profile.params, grade_path)
 
 
