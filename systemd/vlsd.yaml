@@ -134,7 +134,11 @@ aggregation:
   # max_rotating_share of the profile's curb mass (the reference truck: 4th to 6th) and at
   # min_speed_kmh or more. Without an accelerometer the wheel speed's fit is used instead:
   # published within wheel_max_se_pct, and it reads only what the network's gate passed, from
-  # wheel_settle_s after the gate opened.
+  # wheel_settle_s after the gate opened. After a loading stop or a power cycle the load may
+  # be the same (a long wait at the lights with the parking brake set also counts as a stop):
+  # the seconds before are taken back in once the new load's own fit has min_seconds, is within
+  # carry_max_se_pct and agrees with them within carry_sigmas of both standard errors, for as
+  # long as it still agrees (carry_sigmas 0: every new load starts afresh).
   fit:
     max_se_pct: 0.6
     wheel_max_se_pct: 1.0
@@ -145,6 +149,8 @@ aggregation:
     speed_term_seconds: 60
     max_rotating_share: 0.2
     min_speed_kmh: 30.0
+    carry_sigmas: 2.0
+    carry_max_se_pct: 1.0
   # Distinct windows (ending min_separation_s apart) needed before a mass is published.
   min_windows: 3
   # Windows ending this many seconds apart count as distinct (10 s windows: 10 shares no sample).

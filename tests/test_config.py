@@ -76,6 +76,7 @@ def test_values_reach_the_pipeline_node_and_aggregator() -> None:
                 "min_windows": 5,
                 "min_separation_s": 10,
                 "activation": {"min_mean_pedal_pct": 40},
+                "fit": {"carry_sigmas": 0},
             },
             "state_file": None,
             "model": "/opt/m.npz",
@@ -88,7 +89,7 @@ def test_values_reach_the_pipeline_node_and_aggregator() -> None:
     assert cfg.j1939.full_name.arbitrary_address_capable == 0
     agg = cfg.aggregate_config()
     assert agg.min_windows == 5 and agg.activation.min_mean_pedal_pct == 40.0
-    assert agg.min_separation_s == 10.0
+    assert agg.min_separation_s == 10.0 and agg.fit.carry_sigmas == 0.0
     assert cfg.state_file is None and str(cfg.model_path()) == "/opt/m.npz"
 
 
@@ -161,6 +162,10 @@ BAD = [
         "aggregation.min_windows: expected an integer 1..1000, but got 0",
     ),
     ("aggregation: {loading_stop: 60}", "aggregation.loading_stop: expected one of"),
+    (
+        "aggregation: {fit: {carry_sigmas: -1}}",
+        "aggregation.fit.carry_sigmas: expected a number 0..100, but got -1",
+    ),
     ("verbose: true", "verbose: expected one of bus, j1939, truck"),
     ("- bus\n- truck\n", "config: expected a mapping of keys at the top level, but got a list"),
     ("? [a, b]\n: 1\n", "config: expected a name as each key, but got a list on line 1"),

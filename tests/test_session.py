@@ -143,6 +143,41 @@ def test_a_loading_stop_holds_the_estimate_and_starts_anew(
     assert (held.state, held.mass_kg, held.windows_used) == ("held", converged.mass_kg, 0)
 
 
+def _pull(mass_kg: float, seed: int, start_s: float) -> list[can.Message]:
+    """A 60-s pull in top gear from 62 km/h, the pedal ramped up (the trip fit: ~1.3 %)."""
+    spec = RunSpec(mass_kg=mass_kg, seed=seed, start_s=start_s)
+    return [
+        to_message(f, "can0")
+        for f in ManoeuvreRun(spec, Manoeuvre(62.0, 0.2, 1.0, 30.0, 60.0)).frames()
+    ]
+
+
+@pytest.mark.parametrize(("second_kg", "carried"), [(9000.0, True), (11000.0, False)])
+def test_after_a_loading_stop_the_fit_takes_the_same_loads_seconds_back(
+    model_path: Path, second_kg: float, carried: bool
+) -> None:
+    """The same load after the stop: the trip fit reads both pulls (a smaller standard error
+    than the second's alone); another load: the second pull alone."""
+    first = _pull(9000.0, 3, 1000.0)
+    t_end = first[-1].timestamp
+    second = _pull(second_kg, 4, t_end + 71.0)
+    fits = []
+    for carry_sigmas in (2.0, 0.0):
+        fit = TripFitConfig(carry_sigmas=carry_sigmas, carry_max_se_pct=3.0)
+        session = Session.from_path(model_path, aggregate_config=AggregateConfig(fit=fit))
+        for msg in [*first, *standstill(t_end + 0.1, 70.0), *second]:
+            session.feed(msg)
+        assert session.stats().loading_stops == 1
+        fits.append(session.current())
+    both, alone = fits
+    assert alone.fit_mass_kg == pytest.approx(second_kg, rel=0.03)
+    if carried:
+        assert both.fit_se_kg < 0.8 * alone.fit_se_kg
+        assert both.fit_mass_kg == pytest.approx(9000.0, rel=0.02)
+    else:
+        assert (both.fit_mass_kg, both.fit_se_kg) == (alone.fit_mass_kg, alone.fit_se_kg)
+
+
 def test_held_mass_is_published_until_convergence(
     model_path: Path, drive: list[can.Message]
 ) -> None:

@@ -217,6 +217,47 @@ def test_reset_forgets_the_load() -> None:
     assert fit.estimate() is None
 
 
+def _two_loads(first_kg: float, second_kg: float, config: TripFitConfig | None = None):
+    """A fit over 200 s at `first_kg`, a new load, then 60 s at `second_kg` (other noise): the
+    estimate after each of the second load's seconds."""
+    fit = TripFit(config=config)
+    _feed(fit, *_drive(first_kg, seconds=200, seed=1))
+    fit.new_load()
+    t, x, aux = _drive(second_kg, seconds=60, seed=2)
+    out = []
+    for k in range(len(t)):
+        seconds = fit.seconds
+        fit.add_sample(float(t[k]), (*x[k].tolist(), *aux[k].tolist()))
+        if fit.seconds != seconds:
+            out.append(fit.estimate())
+    return fit, out
+
+
+def test_a_new_load_that_agrees_takes_the_earlier_seconds_back() -> None:
+    fit, out = _two_loads(9000.0, 9000.0)
+    assert len(out) == fit.seconds == 60  # one estimate per second of the new load
+    # (a fit's seconds: the grade instrument's fit has one fewer per load than there are)
+    merged = [e is not None and e.seconds > 60 for e in out]
+    first = merged.index(True)
+    # not before the new load's own fit can tell, and from then on every second before counts
+    assert first + 1 >= TripFitConfig().min_seconds
+    assert all(merged[first:])
+    last = out[-1]
+    assert last is not None and last.seconds >= 258
+    assert last.mass_kg == pytest.approx(9000.0, rel=0.01)
+    assert fit.publishable(last)
+    # with carry_sigmas 0 the new load starts afresh
+    _, alone = _two_loads(9000.0, 9000.0, TripFitConfig(carry_sigmas=0.0))
+    assert all(e is None or e.seconds <= 60 for e in alone)
+
+
+def test_a_new_load_that_differs_forgets_the_earlier_seconds() -> None:
+    fit, out = _two_loads(7000.0, 10000.0)
+    assert all(e is None or e.seconds <= 60 for e in out)
+    last = out[-1]
+    assert last is not None and last.mass_kg == pytest.approx(10000.0, rel=0.02)
+
+
 GOOD = np.tile([22.0, 0.3, 1400.0, 800.0, 60.0], (100, 1))
 
 
@@ -302,6 +343,8 @@ def test_config_is_checked() -> None:
         AggregateConfig(published_from="lstm")
     with pytest.raises(ValueError, match="max_se_pct"):
         TripFitConfig(max_se_pct=0.0)
+    with pytest.raises(ValueError, match="carry_sigmas"):
+        TripFitConfig(carry_sigmas=-1.0)
 
 
 def test_a_calibrations_fit_gain_is_the_fits_own_correction(tmp_path) -> None:

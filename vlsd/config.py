@@ -473,6 +473,8 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
         min_speed_kmh=f.real("min_speed_kmh", d_f.min_speed_kmh, 0.0, 200.0),
         wheel_max_se_pct=f.real("wheel_max_se_pct", d_f.wheel_max_se_pct, 0.0, 100.0, lo_open=True),
         wheel_settle_s=f.real("wheel_settle_s", d_f.wheel_settle_s, 0.0, 60.0),
+        carry_sigmas=f.real("carry_sigmas", d_f.carry_sigmas, 0.0, 100.0),
+        carry_max_se_pct=f.real("carry_max_se_pct", d_f.carry_max_se_pct, 0.0, 100.0),
     )
     f.done()
     values: dict[str, Any] = {

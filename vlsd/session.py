@@ -357,7 +357,7 @@ class Session:
     def _new_load(self) -> None:
         """A loading stop or a power cycle: the load may have changed."""
         self._pipeline.new_load()
-        self._fit.reset()
+        self._fit.new_load()
 
     def current(self) -> Published:
         return self._aggregator.current()

@@ -1,5 +1,7 @@
 """The trip fit: the mass from every second of its own gate since the load last changed, with
-grade, wind and rolling resistance kept out of it.
+grade, wind and rolling resistance kept out of it. A loading stop or a power cycle only may
+have changed the load: the seconds before it count again once the new load's own fit agrees
+with them (`TripFitConfig.carry_sigmas`).
 
 The truck's longitudinal balance in a closed gear (small grade θ, vlsd.rls's driveline model)::
 
@@ -47,7 +49,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -102,6 +104,14 @@ class TripFitConfig:
     # and the worst final error from 1.55 to 0.63 %.
     max_rotating_share: float = 0.2
     min_speed_kmh: float = 30.0
+    # A loading stop or a power cycle may have changed the load, or not: a long wait at the
+    # lights with the parking brake set is one too (the tailored WLTC's 68-s stop). The seconds
+    # before it count again while the new load's own fit, with min_seconds and within
+    # carry_max_se_pct, agrees with theirs within carry_sigmas of the two standard errors (the
+    # torque map's error is the same truck's on both sides and does not count). Asked again
+    # each second. 0 sigmas: every new load starts afresh.
+    carry_sigmas: float = 2.0
+    carry_max_se_pct: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("max_se_pct", "wheel_max_se_pct"):
@@ -119,6 +129,10 @@ class TripFitConfig:
         for name in ("min_seconds", "speed_term_seconds"):
             if getattr(self, name) < 3:
                 raise ValueError(f"Expected {name} >= 3, but got {getattr(self, name)}.")
+        for name in ("carry_sigmas", "carry_max_se_pct"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"Expected {name} >= 0, but got {value}.")
         if not 0 <= self.min_accelerometer_share <= 1:
             raise ValueError(
                 "Expected min_accelerometer_share in [0, 1], but got "
@@ -177,6 +191,16 @@ class _Sums:
             ay[i] += ai * y
         self.yy += y * y
 
+    def __add__(self, other: _Sums) -> _Sums:
+        """The sums of both fits' observations (one fit of them all)."""
+        out = _Sums(self.k)
+        out.n = self.n + other.n
+        for name in ("za", "zz", "aa", "zy", "ay"):
+            pairs = zip(getattr(self, name), getattr(other, name), strict=True)
+            setattr(out, name, [a + b for a, b in pairs])
+        out.yy = self.yy + other.yy
+        return out
+
     def solve(self) -> tuple[float, float, float] | None:
         """(slope, intercept, slope's standard error), None while not determined (worked out
         once per change of the sums)."""
@@ -201,6 +225,27 @@ class _Sums:
         r0 = inv[:k]
         var = s2 * sum(r0[i] * sum(zz[i * k + j] * r0[j] for j in rows) for i in rows)
         return beta[0], beta[-1], math.sqrt(max(var, 0.0))
+
+
+@dataclass
+class _LoadSums:
+    """The fits of one load's seconds: the wheel speed's, and the accelerometer's without and
+    with the speed term, each a pair by instrument (the wheel slope, and the wheel slope plus
+    the last second's grade); `seconds` counts the observations of either."""
+
+    wheel: _Sums = field(default_factory=lambda: _Sums(2))
+    accelerometer: dict[int, tuple[_Sums, _Sums]] = field(
+        default_factory=lambda: {term: (_Sums(2 + term), _Sums(2 + term)) for term in (0, 1)}
+    )
+    seconds: int = 0
+
+    def __add__(self, other: _LoadSums) -> _LoadSums:
+        """One fit of both loads' seconds."""
+        accelerometer = {
+            term: (fits[0] + other.accelerometer[term][0], fits[1] + other.accelerometer[term][1])
+            for term, fits in self.accelerometer.items()
+        }
+        return _LoadSums(self.wheel + other.wheel, accelerometer, self.seconds + other.seconds)
 
 
 def _inverse(m: list[float], k: int) -> list[float] | None:
@@ -265,21 +310,35 @@ class TripFit:
         self.reset()
 
     def reset(self) -> None:
-        """A new load: forget every observation."""
-        self._wheel = _Sums(2)
-        # the accelerometer's fits, without and with the speed term, each a pair by instrument:
-        # the wheel slope, and the wheel slope plus the last second's grade
-        self._accelerometer = {term: (_Sums(2 + term), _Sums(2 + term)) for term in (0, 1)}
+        """Forget every observation, the earlier load's too."""
+        self._earlier: tuple[_LoadSums, FitEstimate] | None = None
+        self._start_load()
+
+    def new_load(self) -> None:
+        """The load may have changed (a loading stop, a power cycle): the seconds so far are
+        kept apart, to count again while the new load's own fit agrees with them
+        (`TripFitConfig.carry_sigmas`)."""
+        sums, agrees = self._fitted_sums()  # with the earlier load's where they agree
+        if agrees is not None or self._earlier is None:
+            fitted = self._estimate_of(sums)
+            carry = fitted is not None and self.config.carry_sigmas > 0
+            self._earlier = (sums, fitted) if fitted is not None and carry else None
+        # else this load could not tell yet (a power cycle right after a loading stop): the
+        # earlier load's seconds stay what the next is compared with
+        self._start_load()
+
+    def _start_load(self) -> None:
+        self._sums = _LoadSums()  # this load's seconds
+        self._merged: tuple[int, _LoadSums] | None = None  # (seconds, earlier + this load's)
         self._grade: float | None = None  # the last second's accelerometer minus wheel slope
         self._block: list[tuple[float, ...]] = []  # the second so far
         self._gated_since: float | None = None  # the current run of gated samples began
         self._last_t: float | None = None
-        self._seconds = 0  # observations, of the accelerometer's fits or the wheel speed's
 
     @property
     def seconds(self) -> int:
-        """1-s observations so far."""
-        return self._seconds
+        """1-s observations of this load so far."""
+        return self._sums.seconds
 
     def add_sample(self, t_s: float, row: tuple[float, ...], gated: bool = True) -> None:
         """One sample at t_s (FEATURES then vlsd.pipeline.windows.AUX order; `gated`: the
@@ -329,46 +388,70 @@ class TripFit:
         y = force - k.m_rot * wheel
         if not (math.isfinite(wheel) and math.isfinite(y)):
             return
-        self._seconds += 1
+        sums = self._sums
+        sums.seconds += 1
         if settled:
             # the wheel speed's fit keeps to the network's gate: its slope, the regressor here,
             # lags the truck by half a second, which the lower gears' accelerations turn into
             # error (no VDC2, tuning seed 13, all of the fit's gate: flat 2.52 %, nothing at
             # one of 3 masses, head wind 5.27 %)
             z = (wheel, 1.0)
-            self._wheel.add(z, z, y)
+            sums.wheel.add(z, z, y)
         if not math.isfinite(sensed):
             return
         grade, self._grade = self._grade, sensed - wheel
         # this second's wheel slope, and it plus the grade the last second read (from the
         # second one on)
         instruments = (wheel,) if grade is None else (wheel, wheel + grade)
-        no_term, term = self._accelerometer[0], self._accelerometer[1]
+        no_term, term = sums.accelerometer[0], sums.accelerometer[1]
         for instrument, two, three in zip(instruments, no_term, term, strict=False):
             two.add((instrument, 1.0), (sensed, 1.0), y)
             three.add((instrument, speed, 1.0), (sensed, speed, 1.0), y)
 
     def estimate(self) -> FitEstimate | None:
-        """The fit of the preferred regressor with enough seconds; None while undetermined."""
-        seconds = self._seconds
+        """The fit of the preferred regressor with enough seconds, of this load's seconds and
+        the earlier load's while they agree (`new_load`); None while undetermined."""
+        return self._estimate_of(self._fitted_sums()[0])
+
+    def _fitted_sums(self) -> tuple[_LoadSums, bool | None]:
+        """This load's seconds, with the earlier load's where this load's own fit, with
+        min_seconds and within carry_max_se_pct, agrees with theirs within carry_sigmas; and
+        whether it agrees (None: no earlier load, or this load's own fit cannot tell yet)."""
+        sums, earlier = self._sums, self._earlier
+        if earlier is None:
+            return sums, None
+        own = self._estimate_of(sums)
+        cfg = self.config
+        if own is None or own.seconds < cfg.min_seconds or not own.se_pct <= cfg.carry_max_se_pct:
+            return sums, None  # not yet sure enough to tell (a few seconds' error says little)
+        before_sums, before = earlier
+        limit = cfg.carry_sigmas * math.hypot(own.se_kg, before.se_kg)
+        if abs(own.mass_kg - before.mass_kg) > limit:
+            return sums, False  # another load, as far as this load's seconds tell now
+        if self._merged is None or self._merged[0] != sums.seconds:
+            self._merged = (sums.seconds, before_sums + sums)
+        return self._merged[1], True
+
+    def _estimate_of(self, sums: _LoadSums) -> FitEstimate | None:
+        seconds = sums.seconds
         cfg = self.config
         with_speed = int(cfg.speed_term and seconds >= cfg.speed_term_seconds)
         for source in SOURCES:
             fits: tuple[_Sums, ...]
             if source == "accelerometer":
-                fits = self._accelerometer[with_speed]
+                fits = sums.accelerometer[with_speed]
                 if fits[0].n < cfg.min_accelerometer_share * seconds:
                     continue
             else:
-                fits = (self._wheel,)
+                fits = (sums.wheel,)
             # of its instruments' fits, the surer (the first where they are as sure)
-            solved = [(sums, r) for sums in fits if (r := sums.solve()) is not None]
+            solved = [(fit, r) for fit in fits if (r := fit.solve()) is not None]
             if not solved:
                 continue
-            sums, (m, d, se) = min(solved, key=lambda fit: fit[1][2])
+            best, (m, d, se) = min(solved, key=lambda fit: fit[1][2])
             if self.calibration is not None:
                 m, se = self.calibration.fit_mass(m, se)
-            return FitEstimate(m, se, sums.n, source, d)
+            return FitEstimate(m, se, best.n, source, d)
         return None
 
     def publishable(self, fit: FitEstimate | None) -> bool:

@@ -138,14 +138,14 @@ class _Waiting:
 
 
 class _WaitingFit:
-    """The trip fit while windows wait: its resets wait in the same queue."""
+    """The trip fit while windows wait: its new loads wait in the same queue."""
 
     def __init__(self, fit: Any, queue: list[Any]) -> None:
         self.real = fit
         self.queue = queue
 
-    def reset(self) -> None:
-        self.queue.append(self.real.reset)
+    def new_load(self) -> None:
+        self.queue.append(self.real.new_load)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.real, name)
