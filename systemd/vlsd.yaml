@@ -138,7 +138,8 @@ aggregation:
   # be the same (a long wait at the lights with the parking brake set also counts as a stop):
   # the seconds before are taken back in once the new load's own fit has min_seconds, is within
   # carry_max_se_pct and agrees with them within carry_sigmas of both standard errors, for as
-  # long as it still agrees (carry_sigmas 0: every new load starts afresh).
+  # long as it still agrees (carry_sigmas 0, the default: every new load starts afresh; the
+  # README's "On hills and in wind" has what 2 sigmas changes).
   fit:
     max_se_pct: 0.6
     wheel_max_se_pct: 1.0
@@ -149,7 +150,7 @@ aggregation:
     speed_term_seconds: 60
     max_rotating_share: 0.2
     min_speed_kmh: 30.0
-    carry_sigmas: 2.0
+    carry_sigmas: 0.0
     carry_max_se_pct: 1.0
   # Distinct windows (ending min_separation_s apart) needed before a mass is published.
   min_windows: 3

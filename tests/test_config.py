@@ -76,7 +76,7 @@ def test_values_reach_the_pipeline_node_and_aggregator() -> None:
                 "min_windows": 5,
                 "min_separation_s": 10,
                 "activation": {"min_mean_pedal_pct": 40},
-                "fit": {"carry_sigmas": 0},
+                "fit": {"carry_sigmas": 2},
             },
             "state_file": None,
             "model": "/opt/m.npz",
@@ -89,7 +89,7 @@ def test_values_reach_the_pipeline_node_and_aggregator() -> None:
     assert cfg.j1939.full_name.arbitrary_address_capable == 0
     agg = cfg.aggregate_config()
     assert agg.min_windows == 5 and agg.activation.min_mean_pedal_pct == 40.0
-    assert agg.min_separation_s == 10.0 and agg.fit.carry_sigmas == 0.0
+    assert agg.min_separation_s == 10.0 and agg.fit.carry_sigmas == 2.0
     assert cfg.state_file is None and str(cfg.model_path()) == "/opt/m.npz"
 
 

@@ -233,26 +233,29 @@ def _two_loads(first_kg: float, second_kg: float, config: TripFitConfig | None =
     return fit, out
 
 
+CARRY = TripFitConfig(carry_sigmas=2.0)
+
+
 def test_a_new_load_that_agrees_takes_the_earlier_seconds_back() -> None:
-    fit, out = _two_loads(9000.0, 9000.0)
+    fit, out = _two_loads(9000.0, 9000.0, CARRY)
     assert len(out) == fit.seconds == 60  # one estimate per second of the new load
     # (a fit's seconds: the grade instrument's fit has one fewer per load than there are)
     merged = [e is not None and e.seconds > 60 for e in out]
     first = merged.index(True)
     # not before the new load's own fit can tell, and from then on every second before counts
-    assert first + 1 >= TripFitConfig().min_seconds
+    assert first + 1 >= CARRY.min_seconds
     assert all(merged[first:])
     last = out[-1]
     assert last is not None and last.seconds >= 258
     assert last.mass_kg == pytest.approx(9000.0, rel=0.01)
     assert fit.publishable(last)
-    # with carry_sigmas 0 the new load starts afresh
-    _, alone = _two_loads(9000.0, 9000.0, TripFitConfig(carry_sigmas=0.0))
+    # with carry_sigmas 0 (the default) the new load starts afresh
+    _, alone = _two_loads(9000.0, 9000.0)
     assert all(e is None or e.seconds <= 60 for e in alone)
 
 
 def test_a_new_load_that_differs_forgets_the_earlier_seconds() -> None:
-    fit, out = _two_loads(7000.0, 10000.0)
+    fit, out = _two_loads(7000.0, 10000.0, CARRY)
     assert all(e is None or e.seconds <= 60 for e in out)
     last = out[-1]
     assert last is not None and last.mass_kg == pytest.approx(10000.0, rel=0.02)

@@ -1,7 +1,7 @@
 """The trip fit: the mass from every second of its own gate since the load last changed, with
 grade, wind and rolling resistance kept out of it. A loading stop or a power cycle only may
-have changed the load: the seconds before it count again once the new load's own fit agrees
-with them (`TripFitConfig.carry_sigmas`).
+have changed the load: where `TripFitConfig.carry_sigmas` says so, the seconds before it count
+again while the new load's own fit agrees with them.
 
 The truck's longitudinal balance in a closed gear (small grade θ, vlsd.rls's driveline model)::
 
@@ -109,8 +109,12 @@ class TripFitConfig:
     # before it count again while the new load's own fit, with min_seconds and within
     # carry_max_se_pct, agrees with theirs within carry_sigmas of the two standard errors (the
     # torque map's error is the same truck's on both sides and does not count). Asked again
-    # each second. 0 sigmas: every new load starts afresh.
-    carry_sigmas: float = 2.0
+    # each second. 0 sigmas (the default): every new load starts afresh. With 2 sigmas and 1 %
+    # the held-out evaluation's first estimates came at 29-116 s of gated driving instead of
+    # 54-134 s, but on the flat the worst error rose from 0.81 to 1.11 %: the fit is published
+    # earlier, while its lower gears' seconds weigh more, which makes it less right than its
+    # standard error says (README, "On hills and in wind").
+    carry_sigmas: float = 0.0
     carry_max_se_pct: float = 1.0
 
     def __post_init__(self) -> None:
