@@ -322,18 +322,17 @@ class TripFit:
         """The load may have changed (a loading stop, a power cycle): the seconds so far are
         kept apart, to count again while the new load's own fit agrees with them
         (`TripFitConfig.carry_sigmas`)."""
-        sums, agrees = self._fitted_sums()  # with the earlier load's where they agree
-        if agrees is not None or self._earlier is None:
-            fitted = self._estimate_of(sums)
-            carry = fitted is not None and self.config.carry_sigmas > 0
-            self._earlier = (sums, fitted) if fitted is not None and carry else None
-        # else this load could not tell yet (a power cycle right after a loading stop): the
-        # earlier load's seconds stay what the next is compared with
+        if self.config.carry_sigmas > 0:
+            sums, agrees = self._fitted_sums()  # with the earlier load's where they agree
+            # where this load could not tell yet (a power cycle right after a loading stop),
+            # the earlier load's seconds stay what the next is compared with
+            if agrees is not None or self._earlier is None:
+                fitted = self._estimate_of(sums)
+                self._earlier = None if fitted is None else (sums, fitted)
         self._start_load()
 
     def _start_load(self) -> None:
         self._sums = _LoadSums()  # this load's seconds
-        self._merged: tuple[int, _LoadSums] | None = None  # (seconds, earlier + this load's)
         self._grade: float | None = None  # the last second's accelerometer minus wheel slope
         self._block: list[tuple[float, ...]] = []  # the second so far
         self._gated_since: float | None = None  # the current run of gated samples began
@@ -432,9 +431,7 @@ class TripFit:
         limit = cfg.carry_sigmas * math.hypot(own.se_kg, before.se_kg)
         if abs(own.mass_kg - before.mass_kg) > limit:
             return sums, False  # another load, as far as this load's seconds tell now
-        if self._merged is None or self._merged[0] != sums.seconds:
-            self._merged = (sums.seconds, before_sums + sums)
-        return self._merged[1], True
+        return before_sums + sums, True
 
     def _estimate_of(self, sums: _LoadSums) -> FitEstimate | None:
         seconds = sums.seconds
