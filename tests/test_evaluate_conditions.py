@@ -64,3 +64,29 @@ def test_unknown_condition_is_refused(capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["evaluate", "--conditions", "flat,snow"]) == 64  # a usage error
     err = capsys.readouterr().err
     assert "Expected a condition flat, hillsA, gradeG" in err and "'snow'" in err
+
+
+def test_the_daemons_aggregation_settings_apply_to_the_published_estimates(
+    short_cycle: None, tmp_path: Path
+) -> None:
+    """`--config`: the published estimates are the daemon's under its aggregation section (here
+    a network that needs more distinct windows than the cycle has never publishes), every rule
+    still simulated, and the settings that differ from the defaults are recorded."""
+    args = [str(models.shipped("N4")), "--mass-step-kg", "5000", "--workers", "1", "--no-rls"]
+    args += ["--conditions", "flat"]
+    runs = {}
+    for name, text in {"default": None, "strict": "aggregation:\n  min_windows: 1000\n"}.items():
+        out = tmp_path / name
+        extra = []
+        if text is not None:
+            (tmp_path / "vlsd.yaml").write_text(text)
+            extra = ["--config", str(tmp_path / "vlsd.yaml")]
+        assert main(["evaluate", *args, *extra, "-o", str(out)]) == 0
+        runs[name] = json.loads((out / "evaluation.json").read_text())
+    default, strict = (runs[n]["conditions"]["flat"]["published"] for n in ("default", "strict"))
+    assert default["N4 network"]["never"] == 0 and strict["N4 network"]["never"] == 1
+    assert set(strict) == set(default)  # every rule, named as by default
+    assert runs["default"]["aggregation_changed"] == {}
+    assert runs["strict"]["aggregation_changed"] == {"min_windows": 1000}
+    md = (tmp_path / "strict" / "evaluation.md").read_text()
+    assert "aggregation not the defaults: min_windows 1000" in md

@@ -188,6 +188,31 @@ def test_default_model_is_the_shipped_n4(
     assert code == 0 and summary["summary"] is True and summary["windows_accepted"] == 21
 
 
+def test_the_daemons_aggregation_section_applies_and_flags_go_over_it(
+    files: dict[str, Path], capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """Replayed with the daemon's configuration, a log publishes what the daemon would: its
+    activation rule and publishing rule apply; --published-from and --max-grade-pct win."""
+    config = tmp_path / "vlsd.yaml"
+    config.write_text("aggregation:\n  published_from: network\n")
+    log = str(files["log"])
+    summary = json_lines(replay(capsys, log, "--json", "--config", str(config))[1])[-1]
+    assert summary["state"] == "converged" and summary["reason"].endswith("by the network")
+    default = json_lines(replay(capsys, log, "--json")[1])[-1]
+    assert "by the network" not in default["reason"]  # this drive: the fused rule's own
+    over = [log, "--json", "--config", str(config), "--published-from", "fit"]
+    flag = json_lines(replay(capsys, *over)[1])[-1]
+    assert "by the network" not in flag["reason"]
+    config.write_text(
+        "aggregation:\n  published_from: network\n  activation:\n    min_mean_pedal_pct: 100\n"
+    )
+    refused = json_lines(replay(capsys, log, "--json", "--config", str(config))[1])[-1]
+    assert refused["windows_used"] == 0 and refused["activation_rejections"] == {"pedal_low": 21}
+    config.write_text("aggregation:\n  activation:\n    max_grade_pct: 0.5\n")
+    code, _, err = replay(capsys, log, "--config", str(config), "--max-grade-pct", "-1")
+    assert code == 64 and "max_grade_pct" in err and len(err.strip().splitlines()) == 1
+
+
 def test_default_model_missing_says_what_to_do(
     files: dict[str, Path], capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -27,7 +27,7 @@ import os
 import random
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -116,11 +116,18 @@ class Estimator:
     """What a published estimate comes from: `model`; `grade_model`, a model that reads the
     grade, for the windows `model` is refused on grades (Session's `grade_model`); with
     `carried_offset`, the accelerometer's offset from a previous trip of the same truck, as the
-    daemon's state file carries it (a model that does not read the grade ignores it)."""
+    daemon's state file carries it (a model that does not read the grade ignores it);
+    `aggregate`: the daemon's aggregation settings it publishes under (None: the defaults), each
+    publishing rule of PUBLISHED_FROM in turn in place of its `published_from`."""
 
     model: LstmModel
     grade_model: LstmModel | None = None
     carried_offset: bool = False
+    aggregate: AggregateConfig | None = None
+
+    def aggregate_for(self, mode: str) -> AggregateConfig:
+        """Its aggregation settings under the publishing rule `mode`."""
+        return replace(self.aggregate or AggregateConfig(), published_from=mode)
 
     def carries(self) -> bool:
         """Whether it starts the cycle from a previous trip's offset."""
@@ -189,7 +196,7 @@ def condition_cycle(
             session = Session(
                 e.model,
                 PipelineConfig.for_model(e.model.metadata),
-                AggregateConfig(published_from=mode),
+                e.aggregate_for(mode),
                 truck=truck.params if truck is not None else REFERENCE_TRUCK,
                 grade_model=e.grade_model,
             )
@@ -533,13 +540,15 @@ def evaluate_conditions(
     truck: TruckProfile | None = None,
     grade_model: tuple[str, LstmModel] | None = None,
     carried_offset: bool = False,
+    aggregate: AggregateConfig | None = None,
 ) -> dict[str, Any]:
     """The protocol under each condition: T1-T6 tables of the models (grouped by the pipeline
     each was trained behind) and, with `rls`, of the RLS baselines, and the published estimate
     of the models named in `published` (default: all); with `grade_model` (its name and
     model), also that of each of them trained on flat roads paired with it ("N4+N4g": the
     grade model for the windows on grades); with `carried_offset`, every estimator that reads
-    the grade starts from a previous trip's offset (`Estimator`). The top-level `table`,
+    the grade starts from a previous trip's offset; `aggregate`: the aggregation settings they
+    publish under (None: the defaults; `Estimator`). The top-level `table`,
     `estimates` and `gate` are the flat road's (or the first condition's), as before conditions
     existed; `conditions` holds them all. `truck`: the profile simulated (default: the class-2
     truck)."""
@@ -559,14 +568,14 @@ def evaluate_conditions(
         configs[ACCEL_KEY] = PipelineConfig(**settings)
     per_condition: dict[str, Any] = {}
     publishing = {
-        n: Estimator(models[n], carried_offset=carried_offset)
+        n: Estimator(models[n], carried_offset=carried_offset, aggregate=aggregate)
         for n in (models if published is None else published)
     }
     if grade_model is not None:
         grade_name, grade = grade_model
         for n, e in list(publishing.items()):
             if trained_on_flat_roads(e.model):
-                publishing[f"{n}+{grade_name}"] = Estimator(e.model, grade, carried_offset)
+                publishing[f"{n}+{grade_name}"] = replace(e, grade_model=grade)
     for cond in conditions:
         cycles = condition_set(configs, cond, masses, seed, publishing, workers, progress, truck)
         part_all: dict[str, dict[str, Any]] = {"table": {}, "estimates": {}, "gate": {}}
@@ -592,7 +601,27 @@ def evaluate_conditions(
         "estimates": top["estimates"],
         "gate": top["gate"],
         "conditions": per_condition,
+        "aggregation_changed": aggregation_changes(aggregate),
     }
+
+
+def aggregation_changes(aggregate: AggregateConfig | None) -> dict[str, Any]:
+    """The aggregation settings that differ from the defaults, by their dotted key in the
+    daemon's `aggregation` section (`fit.carry_sigmas`); the publishing rule is left out (every
+    rule is evaluated)."""
+
+    def leaves(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for key, value in d.items():
+            if isinstance(value, Mapping):
+                out.update(leaves(value, f"{prefix}{key}."))
+            else:
+                out[prefix + key] = list(value) if isinstance(value, tuple) else value
+        return out
+
+    given = leaves(asdict(aggregate or AggregateConfig()))
+    default = leaves(asdict(AggregateConfig()))
+    return {k: v for k, v in given.items() if v != default[k] and k != "published_from"}
 
 
 def _hills_text(road: str) -> str:
@@ -620,14 +649,17 @@ def markdown(result: Mapping[str, Any]) -> str:
         return "\n".join(lines)
     names = list(conditions)
     models = list(next(iter(conditions.values()))["published"])
-    lines += [
-        "",
+    intro = (
         "Published estimate (the daemon's session: gate, model, aggregation), worst |error| % at "
         "every moment after its first value over the masses of the model's range, and (in "
-        "brackets) the latest first estimate in seconds of gated driving:",
-        "",
-        *_table_head("published", names),
-    ]
+        "brackets) the latest first estimate in seconds of gated driving"
+    )
+    changed = result.get("aggregation_changed") or {}
+    if changed:
+        intro += "; aggregation not the defaults: " + ", ".join(
+            f"{k} {v}" for k, v in changed.items()
+        )
+    lines += ["", intro + ":", "", *_table_head("published", names)]
     for model in models:
         cells = []
         for c in names:

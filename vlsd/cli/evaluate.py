@@ -61,6 +61,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "carries it); default: learned from nothing in the cycle",
     )
     p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the daemon's configuration: its aggregation section (activation, trip fit, "
+        "publishing thresholds) applies to the published estimates; each publishing rule is "
+        "still simulated",
+    )
+    p.add_argument(
         "--conditions",
         default=None,
         help="comma-separated roads and winds: flat, hillsA (rolling hills, amplitude A %%), "
@@ -121,6 +128,11 @@ def _do_evaluate(args: argparse.Namespace) -> int:
             shipped.resolve(args.grade_model).stem,
             shipped.load_grade_model(args.grade_model, truck),
         )
+    aggregate = None
+    if args.config is not None:
+        from vlsd.config import load_config
+
+        aggregate = load_config(args.config).aggregation
     masses = test_masses(truck, args.mass_step_kg)
     result = evaluate_conditions(
         models,
@@ -133,6 +145,7 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         truck=truck,
         grade_model=grade_model,
         carried_offset=args.carried_offset,
+        aggregate=aggregate,
     )
     paths_out = write(result, args.output)
     print(markdown(result))

@@ -18,7 +18,8 @@ import sys
 import time
 from collections.abc import Iterator
 from contextlib import ExitStack
-from typing import Any
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -35,6 +36,9 @@ from vlsd.replay import Replay, read_truth, replay_log, window_record
 from vlsd.replay_plot import Trace, plot
 from vlsd.session import Session, WindowEstimate
 from vlsd.truck.profile import check_model_profile, load_profile
+
+if TYPE_CHECKING:
+    from vlsd.config import DaemonConfig
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -84,7 +88,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         "--config",
         metavar="FILE",
         help="the daemon's configuration: its truck section's sources, gearbox, driveline and "
-        "reference torque apply",
+        "reference torque apply, and its aggregation section (activation, trip fit, what is "
+        "published); the flags below go over them",
     )
     p.add_argument(
         "--source",
@@ -98,29 +103,29 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--published-from",
         choices=PUBLISHED_FROM,
-        default=AggregateConfig().published_from,
+        default=None,
         help="what the published mass comes from: the network's windows, the trip fit, or "
-        "the fit with the network where they agree (vlsd.aggregate)",
+        f"the fit with the network where they agree (vlsd.aggregate; default "
+        f"{AggregateConfig().published_from})",
     )
     p.add_argument(
         "--max-grade-pct",
         type=float,
-        default=ActivationRule().max_grade_pct,
+        default=None,
         help="windows sensing more grade are not used by a network trained on flat roads "
-        "(inf: none refused; the daemon's aggregation.activation.max_grade_pct)",
+        f"(inf: none refused; the daemon's aggregation.activation.max_grade_pct, default "
+        f"{ActivationRule().max_grade_pct})",
     )
     p.set_defaults(func=_do_replay)
 
 
-def _truck_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """Sources, gearbox and reference torque from --config's truck section, then --source and
-    --gearbox over them."""
+def _truck_settings(args: argparse.Namespace, daemon: DaemonConfig | None) -> dict[str, Any]:
+    """Sources, gearbox and reference torque from the daemon's truck section (--config), then
+    --source and --gearbox over them."""
     out: dict[str, Any] = {}
     sources: dict[str, int] = {}
-    if args.config is not None:
-        from vlsd.config import load_config
-
-        truck = load_config(args.config).truck
+    if daemon is not None:
+        truck = daemon.truck
         sources.update(truck.sources)
         out["gearbox"] = truck.gearbox
         out["gear_rpm_per_mps"] = truck.gear_rpm_per_mps
@@ -144,6 +149,21 @@ def _truck_settings(args: argparse.Namespace) -> dict[str, Any]:
     if args.gearbox is not None:
         out["gearbox"] = args.gearbox
     return out
+
+
+def _aggregate(args: argparse.Namespace, daemon: DaemonConfig | None) -> AggregateConfig:
+    """The daemon's aggregation settings (--config; else the defaults), with --published-from
+    and --max-grade-pct over them."""
+    aggregate = daemon.aggregate_config() if daemon is not None else AggregateConfig()
+    if args.published_from is not None:
+        aggregate = replace(aggregate, published_from=args.published_from)
+    if args.max_grade_pct is not None:
+        try:
+            activation = replace(aggregate.activation, max_grade_pct=args.max_grade_pct)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        aggregate = replace(aggregate, activation=activation)
+    return aggregate
 
 
 def _text_line(estimate: WindowEstimate, published: Published, t0: float) -> str:
@@ -173,7 +193,12 @@ def _do_replay(args: argparse.Namespace) -> int:
         overrides: dict[str, Any] = {"reference_torque_nm": args.reference_torque_nm}
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source
-        overrides.update(_truck_settings(args))
+        daemon = None
+        if args.config is not None:
+            from vlsd.config import load_config
+
+            daemon = load_config(args.config)
+        overrides.update(_truck_settings(args, daemon))
         metadata = read_metadata(model_path)
         profile = load_profile(args.truck)
         check_model_profile(metadata, profile, f"model {model_path}")
@@ -184,11 +209,7 @@ def _do_replay(args: argparse.Namespace) -> int:
             config = PipelineConfig.for_model(metadata, **overrides)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        try:
-            activation = ActivationRule(max_grade_pct=args.max_grade_pct)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-        aggregate = AggregateConfig(published_from=args.published_from, activation=activation)
+        aggregate = _aggregate(args, daemon)
         grade_model = None
         if args.grade_model is not None:
             grade_model = models.load_grade_model(args.grade_model, profile)
