@@ -130,6 +130,30 @@ def test_last_trip_mass_equals_replay(
     assert Path(serial_table).with_suffix(".csv").read_text().startswith("log,log_sha256,")
 
 
+def test_the_daemons_configuration_reaches_every_log(
+    fleet: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--config: each log is read with the truck section's sources and published under the
+    aggregation section, as `vlsd replay --config` (and the daemon) would."""
+    log = fleet / "drive.log.gz"
+    config = tmp_path / "vlsd.yaml"
+    rows = {}
+    for name, text in {
+        "network": "aggregation:\n  published_from: network\n",
+        "speed from 0x31": "truck:\n  sources:\n    speed_mps: 0x31\n",
+    }.items():
+        config.write_text(text)
+        out = tmp_path / f"{len(rows)}.parquet"
+        args = [str(log), "-o", str(out), "--config", str(config), "--no-progress"]
+        assert main(["fleet", "replay", *args]) == 0
+        (rows[name],) = table(out)
+    assert rows["network"]["mass_kg"] == replay_final_mass(log, capsys)  # RULE: the network
+    assert rows["network"]["reason"].endswith("by the network")
+    nothing = rows["speed from 0x31"]
+    assert nothing["status"] == "ok" and nothing["mass_kg"] is None
+    assert "stale:speed_mps 100 %" in nothing["reason"]
+
+
 def test_bad_logs_are_failed_rows_and_the_batch_resumes(fleet: Path, tmp_path: Path) -> None:
     out = tmp_path / "t.parquet"
     garbage = tmp_path / "garbage.log"

@@ -91,6 +91,19 @@ class TruckConfig:
     calibration: str | None = None  # the truck's correction (vlsd calibrate -o FILE)
     calibrate_when_empty: bool = False  # fit it on the first empty trip after a marked stop
 
+    def log_settings(self) -> dict[str, Any]:
+        """What a log recorded on this truck is read with (`PipelineConfig.for_model` settings
+        over the model's own): the sources, the gearbox and its driveline, and the reference
+        torque where one is set."""
+        out: dict[str, Any] = {
+            "sources": dict(self.sources),
+            "gearbox": self.gearbox,
+            "gear_rpm_per_mps": self.gear_rpm_per_mps,
+        }
+        if self.reference_torque_nm is not None:
+            out["reference_torque_nm"] = self.reference_torque_nm
+        return out
+
 
 @dataclass(frozen=True)
 class DaemonConfig:

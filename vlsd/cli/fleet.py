@@ -76,6 +76,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="what the published mass comes from, as vlsd replay (default: fused)",
     )
+    r.add_argument(
+        "--config",
+        metavar="FILE",
+        help="the daemon's configuration, as vlsd replay --config: its truck section's sources, "
+        "gearbox, driveline and reference torque, and its aggregation section, for every log",
+    )
     add_truck_option(r)
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_do_replay)
@@ -96,11 +102,16 @@ def _job(
     published_from: str | None = None,
     truck: str | None = None,
     grade_model: str | None = None,
+    config_file: str | None = None,
 ) -> Any:
     """What every task needs: the model (checked against the truck profile), the pipeline's
     settings, the publishing rule, the profile's truck and the grade model paired with the
-    model (checked here, once, as each task's session will: DataError, one line)."""
+    model (checked here, once, as each task's session will: DataError, one line); with
+    `config_file`, the daemon's truck and aggregation sections (`published_from` over it)."""
+    from dataclasses import replace
+
     from vlsd.aggregate import AggregateConfig
+    from vlsd.config import load_config
     from vlsd.fleet.trips import FleetJob
     from vlsd.model.file import read_metadata
     from vlsd.pipeline.config import PipelineConfig
@@ -110,11 +121,17 @@ def _job(
     profile = load_profile(truck or DEFAULT_PROFILE)
     metadata = read_metadata(path)
     check_model_profile(metadata, profile, f"model {path}")
+    daemon = None if config_file is None else load_config(config_file)
+    settings: dict[str, Any] = {"reference_torque_nm": None}
+    if daemon is not None:
+        settings.update(daemon.truck.log_settings())
     try:
-        config = PipelineConfig.for_model(metadata, reference_torque_nm=None)
+        config = PipelineConfig.for_model(metadata, **settings)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    aggregate = None if published_from is None else AggregateConfig(published_from=published_from)
+    aggregate = None if daemon is None else daemon.aggregation
+    if published_from is not None:
+        aggregate = replace(aggregate or AggregateConfig(), published_from=published_from)
     grade_path = None
     if grade_model is not None:  # the pair's own check, as each task's session makes it
         from vlsd.model import load_model
@@ -163,7 +180,7 @@ def _do_replay(args: argparse.Namespace) -> int:
     if not logs:
         raise UsageError(f"expected logs, but {' '.join(args.paths)} names none")
     masses = Masses(args.masses)
-    job = _job(args.model, args.published_from, args.truck, args.grade_model)
+    job = _job(args.model, args.published_from, args.truck, args.grade_model, args.config)
     max_laden_kg = args.max_laden_kg
     if max_laden_kg is None:  # the profile's
         max_laden_kg = job.truck.max_laden_mass_kg

@@ -122,15 +122,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 def _truck_settings(args: argparse.Namespace, daemon: DaemonConfig | None) -> dict[str, Any]:
     """Sources, gearbox and reference torque from the daemon's truck section (--config), then
     --source and --gearbox over them."""
-    out: dict[str, Any] = {}
-    sources: dict[str, int] = {}
-    if daemon is not None:
-        truck = daemon.truck
-        sources.update(truck.sources)
-        out["gearbox"] = truck.gearbox
-        out["gear_rpm_per_mps"] = truck.gear_rpm_per_mps
-        if args.reference_torque_nm is None and truck.reference_torque_nm is not None:
-            out["reference_torque_nm"] = truck.reference_torque_nm
+    out: dict[str, Any] = {} if daemon is None else daemon.truck.log_settings()
+    if args.reference_torque_nm is not None:
+        out["reference_torque_nm"] = args.reference_torque_nm
+    sources: dict[str, int] = out.get("sources", {})
     for item in args.source:
         name, _, sa = item.partition("=")
         if name not in SOURCE_GROUPS and name not in SOURCE_SIGNALS:
