@@ -126,7 +126,7 @@ aggregation:
   fit_floor_pct: 1.5
   network_floor_pct: 0.5
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds
-  # of its own driving; the accelerometer's fit once it has min_accelerometer_share of the
+  # of its own driving, min_gated_seconds of them through the network's gate; the accelerometer's fit once it has min_accelerometer_share of the
   # seconds (else the wheel speed's, grade not measured). speed_term: the accelerometer's fit
   # takes a term in the speed as well as the intercept, for a steady wind's share of the drag
   # (rho CdA w v), from speed_term_seconds of its driving on (a few pulls cannot tell it apart).
@@ -145,6 +145,7 @@ aggregation:
     wheel_max_se_pct: 1.0
     wheel_settle_s: 2.0
     min_seconds: 20
+    min_gated_seconds: 0
     min_accelerometer_share: 0.5
     speed_term: true
     speed_term_seconds: 60

@@ -177,6 +177,10 @@ BAD = [
         "aggregation: {fit: {carry_sigmas: -1}}",
         "aggregation.fit.carry_sigmas: expected a number 0..100, but got -1",
     ),
+    (
+        "aggregation: {fit: {min_gated_seconds: -1}}",
+        "aggregation.fit.min_gated_seconds: expected an integer 0..100000, but got -1",
+    ),
     ("verbose: true", "verbose: expected one of bus, j1939, truck"),
     ("- bus\n- truck\n", "config: expected a mapping of keys at the top level, but got a list"),
     ("? [a, b]\n: 1\n", "config: expected a name as each key, but got a list on line 1"),

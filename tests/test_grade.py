@@ -318,12 +318,17 @@ def replay_summary(log: Path, *extra: str) -> dict[str, Any]:
 
 def test_replay_with_n4g_for_the_windows_on_hills(hills_log: Path) -> None:
     """`vlsd replay --grade-model N4g` on the hills: after 5 km the offset is known and N4g
-    takes the windows N4 refuses on the hills, and the published mass stays right."""
+    takes the windows N4 refuses on the hills, and the published mass stays right. The pair's
+    N4 keeps its windows; the few more it takes are those the known offset brings under the
+    grade rule (N4 alone judges the grade with the offset in it); no other refusal moves."""
     alone, pair = replay_summary(hills_log), replay_summary(hills_log, "--grade-model", "N4g")
     assert alone["grade_windows"] == 0 and pair["grade_windows"] > 20
-    refused = alone["activation_rejections"]["on_grade"]
-    assert pair["activation_rejections"]["on_grade"] == refused - pair["grade_windows"]
-    assert pair["windows_used"] == alone["windows_used"] + pair["grade_windows"]
+    refused = alone["activation_rejections"].pop("on_grade")
+    on_grade = pair["activation_rejections"].pop("on_grade")
+    assert pair["activation_rejections"] == alone["activation_rejections"]
+    offset_only = pair["windows_used"] - alone["windows_used"] - pair["grade_windows"]
+    assert 0 <= offset_only <= 0.05 * refused
+    assert on_grade == refused - pair["grade_windows"] - offset_only
     assert pair["mass_kg"] == pytest.approx(9000.0, rel=0.02)
 
 

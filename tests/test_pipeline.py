@@ -325,6 +325,23 @@ def test_the_trip_fits_samples_are_the_gated_ones_in_any_gear_and_speed(
     assert all(b[0] - a[0] == pytest.approx(0.1) for a, b in zip(taken, taken[1:], strict=False))
 
 
+def test_the_trip_fit_reads_every_accelerometer_frame() -> None:
+    """With the wheel speed's slope as the network's acceleration, the fit's accelerometer is
+    each sample period's mean of VDC2 (every 10 ms), not the last frame's: its noise is what
+    the fit's residual mostly is. Here VDC2 alternates 0.2 and 0.4 m/s^2 frame by frame."""
+    low, high = ({**CRUISE, "VDC2": {"accel_mps2": a}} for a in (0.2, 0.4))
+    p = Pipeline(PipelineConfig(accel_source="wheel"))
+    rows = p.keep_fit_samples()
+    taken = []
+    for t, can_id, data in traffic(15.0, lambda t: low if round(t * 100) % 2 else high):
+        p.feed(t, can_id, data)
+        taken += rows
+        rows.clear()
+    assert len(taken) > 100
+    sensed = [row[len(FEATURES) + 1] for _, row, _ in taken[10:]]
+    assert sensed == pytest.approx([0.3] * len(sensed), abs=0.011)
+
+
 def test_without_asking_no_fit_samples_are_kept() -> None:
     p, _ = run(traffic(5.0))
     assert p._fit_rows is None

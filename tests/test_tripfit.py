@@ -208,6 +208,23 @@ def test_without_accelerometer_the_fit_reads_the_settled_gated_seconds_only() ->
     assert TripFitConfig().wheel_settle_s == 2.0
 
 
+def test_the_fit_waits_for_seconds_of_the_networks_gate_where_asked() -> None:
+    """`min_gated_seconds`: seconds the network's gate did not pass (a lower gear, say) make the
+    fit sure but not publishable; it is once enough settled gated seconds come in."""
+    t, x, aux = _drive(9000.0, seconds=300)
+    config = TripFitConfig(min_gated_seconds=20)
+    lower, waiting = TripFit(), TripFit(config=config)
+    for fit in (lower, waiting):
+        _feed(fit, t, x, aux, gated=False)
+    sure = lower.estimate()
+    assert sure is not None and sure.gated_seconds == 0 and lower.publishable(sure)
+    assert not waiting.publishable(waiting.estimate())
+    more = _drive(9000.0, seconds=30, seed=1)
+    _feed(waiting, more[0] + 400.0, *more[1:])  # after a gap: 2 s to settle, then 28 s
+    est = waiting.estimate()
+    assert est is not None and est.gated_seconds == 28 and waiting.publishable(est)
+
+
 def test_reset_forgets_the_load() -> None:
     t, x, aux = _drive(8000.0, seconds=100)
     fit = TripFit(config=TripFitConfig(min_seconds=20))
@@ -375,3 +392,44 @@ def test_a_calibrations_fit_gain_is_the_fits_own_correction(tmp_path) -> None:
     assert load_calibration(path).fit_gain == pytest.approx(0.97)
     save_calibration(path, Calibration())
     assert load_calibration(path).fit_gain is None
+
+
+def test_an_accelerometer_averaged_over_each_period_is_centred_on_the_tick() -> None:
+    """The pipeline gives the fit each sample period's mean of the accelerometer, which lags the
+    sample's force by half a period; the wheel speed's slope, the instrument, lags by half a
+    second. Uncentred that lag moves the mass (here 1.4 % from the fit on the tick's own
+    accelerometer); `sensed_period_mean` takes it back (this sample's and the next's mean)."""
+    n = int(400 / DT)
+    t = np.arange(n) * DT
+    parts = [(0.3, 2 * np.pi / 7.0), (0.2, 2 * np.pi / 3.0)]  # two: a speed term absorbs one
+
+    def wave(lag_s: float = 0.0):
+        return sum(amp * np.sin(w * (t - lag_s)) for amp, w in parts)
+
+    a = wave()
+    speed = 22.0 - sum(amp / w * np.cos(w * t) for amp, w in parts)
+    # the mean over (t - DT, t] of each sine
+    period_mean = sum(amp * (np.cos(w * (t - DT)) - np.cos(w * t)) / (w * DT) for amp, w in parts)
+    p = REFERENCE_TRUCK
+    rpm = speed * gear_rpm_per_mps(p.gear_ratios, p.final_drive, p.wheel_radius_m)[p.top_gear - 1]
+    probe = TripFit()
+    force = probe.model.m_rot * a + 9000.0 * (a + G * 0.006)
+    x = np.zeros((n, len(FEATURES)))
+    columns = {"speed_mps": speed, "accel_mps2": a, "engine_speed_rpm": rpm, "pedal_pct": 50.0}
+    for name, col in columns.items():
+        x[:, FEATURES.index(name)] = col
+    x[:, FEATURES.index("engine_torque_nm")] = _torque_for(probe, force, speed, rpm)
+    wheel = wave(lag_s=0.5)
+    errors = {}
+    for name, sensed, centred in (
+        ("tick", a, False),
+        ("mean", period_mean, False),
+        ("centred", period_mean, True),
+    ):
+        fit = TripFit(sensed_period_mean=centred)
+        _feed(fit, t, x, np.stack([wheel, sensed], axis=1))
+        est = fit.estimate()
+        assert est is not None and est.source == "accelerometer"
+        errors[name] = 100 * (est.mass_kg / 9000.0 - 1)
+    assert abs(errors["mean"] - errors["tick"]) > 1.0, errors
+    assert abs(errors["centred"] - errors["tick"]) < 0.3, errors

@@ -477,6 +477,7 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
     fit = TripFitConfig(
         max_se_pct=f.real("max_se_pct", d_f.max_se_pct, 0.0, 100.0, lo_open=True),
         min_seconds=f.integer("min_seconds", d_f.min_seconds, 3, 100_000),
+        min_gated_seconds=f.integer("min_gated_seconds", d_f.min_gated_seconds, 0, 100_000),
         min_accelerometer_share=f.real(
             "min_accelerometer_share", d_f.min_accelerometer_share, 0.0, 1.0
         ),

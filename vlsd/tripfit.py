@@ -36,6 +36,13 @@ is still a valid instrument (it is not this second's noise), only a weaker one.
 A truck without an accelerometer gets the same fit with the wheel speed's slope as regressor and
 instrument; grade is then not measured but a disturbance (README: what accuracy that reaches).
 
+The accelerometer is read at every frame (VDC2 every 10 ms), each sample period's mean, not the
+last frame before the tick: its noise times the mass is most of the residual (the simulated
+VDC2's 0.05 m/s^2 of noise and 0.1 m/s^2 steps are 160-170 N in a second's mean of 10 held
+frames at 9 t), so the mean of 100 frames a second takes about a third of it. The period's mean
+lags the tick's force by half a period, which matters against an instrument that lags by half
+a second, so each sample takes the mean of its period and the next's (`sensed_period_mean`).
+
 Observations are 1-s means of consecutive samples of the fit's own gate (`TripFitConfig`: the
 network's gate in more gears and at lower speeds), so neighbouring
 observations are nearly independent and the slope's standard error, from the residuals, means
@@ -55,12 +62,14 @@ from typing import Any
 import numpy as np
 
 from vlsd.pipeline.config import FEATURES
+from vlsd.pipeline.windows import AUX
 from vlsd.rls import DrivelineModel
 from vlsd.truck import REFERENCE_TRUCK, TruckParams
 
 _SPEED = FEATURES.index("speed_mps")
 _RPM = FEATURES.index("engine_speed_rpm")
 _TORQUE = FEATURES.index("engine_torque_nm")
+_SENSED = len(FEATURES) + AUX.index("sensed_accel_mps2")  # in a sample's row
 SOURCES = ("accelerometer", "wheel")  # what the fit's regressor is, in order of preference
 # a fit's matrix is inverted by numpy's LU rather than its adjugate where the determinant's
 # terms cancel to within this share of their size (the adjugate loses the digits they share)
@@ -85,6 +94,10 @@ class TripFitConfig:
     wheel_max_se_pct: float = 1.0
     wheel_settle_s: float = 2.0
     min_seconds: int = 20  # 1-s observations at least before anything is published
+    # of them, seconds the network's gate passed (settled, as the wheel speed's fit counts
+    # them) before the fit is published: the lower gears' seconds alone are less right than
+    # their standard error says (the torque map's error over their operating points)
+    min_gated_seconds: int = 0
     # the accelerometer's fit is used once it has this share of the wheel fit's seconds
     min_accelerometer_share: float = 0.5
     # a term in the speed as well: a steady wind w adds rho CdA w v to the drag (and a constant),
@@ -133,6 +146,8 @@ class TripFitConfig:
         for name in ("min_seconds", "speed_term_seconds"):
             if getattr(self, name) < 3:
                 raise ValueError(f"Expected {name} >= 3, but got {getattr(self, name)}.")
+        if self.min_gated_seconds < 0:
+            raise ValueError(f"Expected min_gated_seconds >= 0, but got {self.min_gated_seconds}.")
         for name in ("carry_sigmas", "carry_max_se_pct"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -154,6 +169,7 @@ class FitEstimate:
     source: str  # one of SOURCES
     # d: rolling resistance, wind and offset together (N; with the speed term, its value at 0 m/s)
     intercept_n: float
+    gated_seconds: int = 0  # of the load's seconds, those the network's gate passed (settled)
 
     @property
     def se_pct(self) -> float:
@@ -290,8 +306,15 @@ class TripFit:
         calibration: Any = None,
         gears: tuple[int, ...] = (),
         dt_s: float = 0.1,
+        sensed_period_mean: bool = False,
     ) -> None:
         self.config = config or TripFitConfig()
+        # the accelerometer column is the mean over each sample's period (t - dt_s, t], half a
+        # period behind the sample's force: each sample then waits for the next to take the
+        # two periods' mean, centred on its tick (vlsd.pipeline.signals.SENSED_MEAN). A lag of
+        # 50 ms between force and accelerometer moves the fit: on tuning seed 12 (8.4 t, hills
+        # +-1.5 %) the uncentred mean ended 0.6 % low, centred within 0.01 %.
+        self.sensed_period_mean = sensed_period_mean
         cfg = self.config
         self.model = DrivelineModel.of(params, params.top_gear)
         # the fit's gears: the network's gated ones (`gears`; empty: the top gear) and every
@@ -337,6 +360,8 @@ class TripFit:
         self._block: list[tuple[float, ...]] = []  # the second so far
         self._gated_since: float | None = None  # the current run of gated samples began
         self._last_t: float | None = None
+        # (sensed_period_mean) the sample waiting for the next: time, row, gated
+        self._waiting: tuple[float, tuple[float, ...], bool] | None = None
 
     @property
     def seconds(self) -> int:
@@ -347,7 +372,22 @@ class TripFit:
         """One sample at t_s (FEATURES then vlsd.pipeline.windows.AUX order; `gated`: the
         network's gate passed it). Consecutive ones (`dt_s` apart) make up the 1-s
         observations; a gap, or a sample below the fit's speed, ends the second so far
-        unfinished."""
+        unfinished. With `sensed_period_mean`, a sample counts when the next comes, its
+        accelerometer the mean of its period's and the next's (the last before a gap keeps its
+        own)."""
+        if not self.sensed_period_mean:
+            self._add(t_s, row, gated)
+            return
+        waiting, self._waiting = self._waiting, (t_s, row, gated)
+        if waiting is None:
+            return
+        t_w, row_w, gated_w = waiting
+        if t_s - t_w <= 1.5 * self.dt_s:
+            mean = 0.5 * (row_w[_SENSED] + row[_SENSED])
+            row_w = (*row_w[:_SENSED], mean, *row_w[_SENSED + 1 :])
+        self._add(t_w, row_w, gated_w)
+
+    def _add(self, t_s: float, row: tuple[float, ...], gated: bool) -> None:
         last, self._last_t = self._last_t, t_s
         block = self._block
         if last is not None and t_s - last > 1.5 * self.dt_s:
@@ -452,7 +492,7 @@ class TripFit:
             best, (m, d, se) = min(solved, key=lambda fit: fit[1][2])
             if self.calibration is not None:
                 m, se = self.calibration.fit_mass(m, se)
-            return FitEstimate(m, se, best.n, source, d)
+            return FitEstimate(m, se, best.n, source, d, sums.wheel.n)
         return None
 
     def publishable(self, fit: FitEstimate | None) -> bool:
@@ -461,6 +501,7 @@ class TripFit:
             fit is not None
             and fit.mass_kg > 0
             and fit.seconds >= cfg.min_seconds
+            and fit.gated_seconds >= cfg.min_gated_seconds
             and fit.se_pct
             <= (cfg.max_se_pct if fit.source == "accelerometer" else cfg.wheel_max_se_pct)
         )

@@ -45,7 +45,6 @@ from vlsd.pipeline.grade import AccelOffset
 from vlsd.pipeline.signals import (
     MAX_ACCEL_MISMATCH_MPS2,
     NO_SOURCE,
-    SENSED_ACCEL,
     SENSED_MEAN,
     MeanSignal,
     Signal,
@@ -472,8 +471,8 @@ class BulkPipeline:
         ).tolist()
         if signals.derived is not None:  # Signals.accelerations
             a_wheel = value["accel_mps2"]
-            known = SENSED_ACCEL in fresh
-            sensed = np.where(fresh[SENSED_ACCEL], value[SENSED_ACCEL], math.nan) if known else None
+            known = SENSED_MEAN in fresh
+            sensed = np.where(fresh[SENSED_MEAN], value[SENSED_MEAN], math.nan) if known else None
         else:
             wheel = fresh.get("wheel_slope", none)
             a_wheel = np.where(wheel, value.get("wheel_slope", 0.0), math.nan)

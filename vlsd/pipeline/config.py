@@ -22,8 +22,9 @@ DEFAULT_ACCEL_SOURCE = "wheel"
 DEFAULT_STALENESS_S = {
     "speed_mps": 0.35,  # CCVS1, 100 ms
     "accel_mps2": 0.15,  # VDC2 10 ms / ACCS 20 ms; derived: from CCVS1
-    "sensed_accel_mps2": 0.15,  # VDC2, 10 ms (the trip fit's accelerometer)
-    "sensed_mean_mps2": 0.15,  # the same, averaged over a sample period (the grade input)
+    "sensed_accel_mps2": 0.15,  # VDC2, 10 ms, the last frame held (who sends it)
+    # the same, averaged over a sample period (the trip fit's accelerometer, the grade input)
+    "sensed_mean_mps2": 0.15,
     "engine_speed_rpm": 0.15,  # EEC1, 10-20 ms
     "actual_torque_pct": 0.15,  # EEC1
     "pedal_pct": 0.25,  # EEC2, 50 ms

@@ -57,7 +57,9 @@ class Pipeline:
         for (group, feature), name in tracked.items():
             by_group.setdefault(group, []).append((feature, name))
         names = [*tracked.values(), "accel_mps2"]
-        if cfg.grade_input:  # the accelerometer once more, averaged (vlsd.pipeline.grade)
+        # the accelerometer once more, averaged: for the grade input (vlsd.pipeline.grade) and,
+        # where the network's acceleration is the wheel speed's slope, the trip fit
+        if cfg.grade_input or cfg.accel_source not in ACCEL_GROUPS:
             by_group[SENSED_GROUP].append(("accel_mps2", SENSED_MEAN))
             names.append(SENSED_MEAN)
         # pgn -> (group cut down to the fields read, so a frame decodes only those; its

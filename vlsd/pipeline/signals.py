@@ -37,8 +37,10 @@ ACCEL_GROUPS = {"vdc2": "VDC2", "accs": "ACCS"}  # accel_source -> its group ("w
 # wheel speed: it senses g sin(grade) too, which the trip fit (vlsd.tripfit) needs.
 SENSED_ACCEL = "sensed_accel_mps2"
 SENSED_GROUP = "VDC2"
-# The same accelerometer averaged over each sample period (`MeanSignal`), read where the
-# pipeline gives the network a grade input (vlsd.pipeline.grade); the trip fit keeps SENSED_ACCEL.
+# The same accelerometer averaged over each sample period (`MeanSignal`): every 10-ms frame
+# counts, not the last before the tick alone. The grade input reads it (vlsd.pipeline.grade),
+# and so does the trip fit, whose residual it mostly is (the simulated VDC2's noise of
+# 0.05 m/s^2 and 0.1 m/s^2 steps, times the mass).
 SENSED_MEAN = "sensed_mean_mps2"
 TRACKED_GROUPS = tuple(dict.fromkeys(group for group, _ in TRACKED))  # each once, in order
 # Every single-frame group the pipeline may read: the daemon's receive filters and the config's
@@ -388,10 +390,12 @@ class Signals:
 
     def accelerations(self, t: float) -> tuple[float, float]:
         """(wheel-speed slope, accelerometer) at t, NaN where not held fresh: what the trip fit
-        reads besides the network's inputs."""
+        reads besides the network's inputs. Where the network's acceleration is the wheel
+        speed's slope, the accelerometer is the sample period's mean (SENSED_MEAN: it lags the
+        tick by half a period, which `TripFit` takes back); else the network's own, held."""
         if self.derived is not None:  # the network's acceleration is the wheel speed's slope
             a_wheel = self.fresh_value("accel_mps2", t)
-            sensed = SENSED_ACCEL
+            sensed = SENSED_MEAN
         else:  # the network's is the accelerometer; the slope is the plausibility check's
             w = self.wheel_slope
             fresh = w is not None and w.fresh(t, self.stale_s["speed_mps"])
