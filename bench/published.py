@@ -48,30 +48,16 @@ RULES: Mapping[str, AggregateConfig] = {
     # gate took in the lower gears)
     "fused, fit sure at 1 %": replace(DEFAULT, fit=replace(DEFAULT.fit, max_se_pct=1.0)),
     "fused, fit sure at 0.7 %": replace(DEFAULT, fit=replace(DEFAULT.fit, max_se_pct=0.7)),
-    # sure earlier than 0.6 % ... later: the fit reading every accelerometer frame has about
-    # half the standard error it had on the last frame before each tick
-    "fused, fit sure at 0.5 %": replace(DEFAULT, fit=replace(DEFAULT.fit, max_se_pct=0.5)),
-    "fused, fit sure at 0.4 %": replace(DEFAULT, fit=replace(DEFAULT.fit, max_se_pct=0.4)),
-    # the fit alone only after seconds of the network's gate (20, 10), sure at 0.6 / 0.5 %
-    **{
-        f"fused, fit after {g} s gated, sure at {se} %": replace(
-            DEFAULT, fit=replace(DEFAULT.fit, min_gated_seconds=g, max_se_pct=se)
-        )
-        for g in (10, 20)
-        for se in (0.6, 0.5)
-    },
-    # the seconds before a loading stop carried while the two loads agree (README: the carried
-    # rows; bench/fit-carry.yaml)
-    "fused, carried": replace(DEFAULT, fit=replace(DEFAULT.fit, carry_sigmas=2.0)),
-    "fused, carried, fit sure at 0.4 %": replace(
-        DEFAULT, fit=replace(DEFAULT.fit, carry_sigmas=2.0, max_se_pct=0.4)
+    # the fit published from its own seconds at once and not carried over stops, as before
+    # min_gated_seconds (with every accelerometer frame it is sure in the city, 1-1.6 % off)
+    "fused, fit at once, not carried": replace(
+        DEFAULT, fit=replace(DEFAULT.fit, min_gated_seconds=0, carry_sigmas=0.0)
     ),
-    **{
-        f"fused, carried, fit after {g} s gated": replace(
-            DEFAULT, fit=replace(DEFAULT.fit, carry_sigmas=2.0, min_gated_seconds=g)
-        )
-        for g in (10, 20)
-    },
+    "fused, fit after 20 s gated, not carried": replace(
+        DEFAULT, fit=replace(DEFAULT.fit, min_gated_seconds=20, carry_sigmas=0.0)
+    ),
+    "fused, fit after 20 s gated": replace(DEFAULT, fit=replace(DEFAULT.fit, min_gated_seconds=20)),
+    "fused, fit sure at 0.5 %": replace(DEFAULT, fit=replace(DEFAULT.fit, max_se_pct=0.5)),
     "fit": replace(DEFAULT, published_from="fit"),
     "fused, intercept only": replace(DEFAULT, fit=replace(DEFAULT.fit, speed_term=False)),
     "fit, intercept only": replace(

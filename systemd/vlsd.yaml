@@ -126,8 +126,9 @@ aggregation:
   fit_floor_pct: 1.5
   network_floor_pct: 0.5
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds
-  # of its own driving, min_gated_seconds of them through the network's gate; the accelerometer's fit once it has min_accelerometer_share of the
-  # seconds (else the wheel speed's, grade not measured). speed_term: the accelerometer's fit
+  # of its own driving, min_gated_seconds of them through the network's gate (the lower gears'
+  # seconds alone are less right than their standard error says); the accelerometer's fit once
+  # it has min_accelerometer_share of the seconds (else the wheel speed's, grade not measured). speed_term: the accelerometer's fit
   # takes a term in the speed as well as the intercept, for a steady wind's share of the drag
   # (rho CdA w v), from speed_term_seconds of its driving on (a few pulls cannot tell it apart).
   # Its own gate: the network's, but in every gear whose rotating parts weigh at most
@@ -138,20 +139,20 @@ aggregation:
   # be the same (a long wait at the lights with the parking brake set also counts as a stop):
   # the seconds before are taken back in once the new load's own fit has min_seconds, is within
   # carry_max_se_pct and agrees with them within carry_sigmas of both standard errors, for as
-  # long as it still agrees (carry_sigmas 0, the default: every new load starts afresh; the
-  # README's "On hills and in wind" has what 2 sigmas changes).
+  # long as it still agrees (carry_sigmas 0: every new load starts afresh; the README's "On
+  # hills and in wind" has what the carry changes).
   fit:
     max_se_pct: 0.6
     wheel_max_se_pct: 1.0
     wheel_settle_s: 2.0
     min_seconds: 20
-    min_gated_seconds: 0
+    min_gated_seconds: 10
     min_accelerometer_share: 0.5
     speed_term: true
     speed_term_seconds: 60
     max_rotating_share: 0.2
     min_speed_kmh: 30.0
-    carry_sigmas: 0.0
+    carry_sigmas: 2.0
     carry_max_se_pct: 1.0
   # Distinct windows (ending min_separation_s apart) needed before a mass is published.
   min_windows: 3

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 
-from vlsd.aggregate import AggregateConfig
 from vlsd.cli import main
 from vlsd.config import (
     DEFAULT_STATE_FILE,
@@ -22,7 +20,6 @@ from vlsd.config import (
     parse_config,
 )
 from vlsd.errors import EX_CONFIG, ConfigError
-from vlsd.tripfit import TripFitConfig
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "systemd" / "vlsd.yaml"
 
@@ -94,14 +91,6 @@ def test_values_reach_the_pipeline_node_and_aggregator() -> None:
     assert agg.min_windows == 5 and agg.activation.min_mean_pedal_pct == 40.0
     assert agg.min_separation_s == 10.0 and agg.fit.carry_sigmas == 2.0
     assert cfg.state_file is None and str(cfg.model_path()) == "/opt/m.npz"
-
-
-def test_the_carried_fit_benchmark_configuration_changes_the_carry_alone() -> None:
-    """bench/fit-carry.yaml (the README's carried rows: `vlsd evaluate --config`) is the
-    defaults but for the trip fit's carry over stops."""
-    path = EXAMPLE.parents[1] / "bench" / "fit-carry.yaml"
-    agg = load_config(path).aggregate_config()
-    assert agg == replace(AggregateConfig(), fit=replace(TripFitConfig(), carry_sigmas=2.0))
 
 
 BAD = [

@@ -663,15 +663,15 @@ def test_periodic_groups_sent_on_a_frame_carry_this_periods_data(
 
 def test_the_trip_fit_is_broadcast_between_windows(model_path: Path, tmp_path: Path) -> None:
     """The tailored WLTC's first 420 s: no top-gear window, but the trip fit (4th to 6th from
-    30 km/h) becomes sure (to 1 % here), and CVW carries it from then on without waiting for a
-    window."""
+    30 km/h) becomes sure (to 1 % here, and without the default's 10 s of the network's gate),
+    and CVW carries it from then on without waiting for a window."""
     whole = tailored_wltc()
     keep = whole.t_s <= 420.0
     trace = SpeedTrace(whole.t_s[keep], whole.speed_mps[keep])
     frames = list(CycleRun(RunSpec(mass_kg=9300.0, seed=3), trace).frames())
     t0 = frames[0][0]
     script = [(t - t0, to_message((t, can_id, data))) for t, can_id, data in frames]
-    sure = {"aggregation": {"fit": {"max_se_pct": 1.0}}}
+    sure = {"aggregation": {"fit": {"max_se_pct": 1.0, "min_gated_seconds": 0}}}
     daemon, bus = run_scripted(model_path, tmp_path, ScriptedBus(script, 421.0), **sure)
     published = daemon.published
     assert published is not None and published.state == "converged"

@@ -235,21 +235,28 @@ def test_a_power_cycle_starts_the_next_estimate_as_a_restarted_daemon(
     assert session.stats().events["power_cycles"] == 1
 
 
-def test_the_trip_fit_publishes_from_lower_gears_before_any_gated_window() -> None:
+def test_the_trip_fit_is_sure_from_lower_gears_but_waits_for_the_networks_gate() -> None:
     """The tailored WLTC's first 420 s never hold the top gear at 60 km/h, but the trip fit's
-    own gate (4th to 6th from 30 km/h) sees enough of its accelerations to publish alone (sure
-    to 1 % here; the default of 0.6 % takes longer)."""
+    own gate (4th to 6th from 30 km/h) sees enough of its accelerations to be sure (to 1 %
+    here). By default it is not published before 10 of its seconds are the network's gate's
+    (the lower gears alone are less right than their standard error says); without that it is
+    published alone."""
     whole = tailored_wltc()
     keep = whole.t_s <= 420.0
     trace = SpeedTrace(whole.t_s[keep], whole.speed_mps[keep])
     model = load_model(str(shipped()))
-    sure = AggregateConfig(fit=TripFitConfig(max_se_pct=1.0))
-    session = Session(model, PipelineConfig.for_model(model.metadata), sure)
-    for frame in CycleRun(RunSpec(mass_kg=9300.0, seed=3), trace).frames():
-        session.feed(to_message(frame))
-    stats = session.stats()
-    assert stats.windows == 0 and stats.samples_accepted == 0  # the network saw nothing
-    published = session.current()
-    assert published.state == "converged" and published.source == "fit"
-    assert published.mass_kg is not None
-    assert abs(published.mass_kg - 9300.0) < 0.015 * 9300.0
+    frames = [to_message(f) for f in CycleRun(RunSpec(mass_kg=9300.0, seed=3), trace).frames()]
+    published = {}
+    for gated in (10, 0):
+        sure = AggregateConfig(fit=TripFitConfig(max_se_pct=1.0, min_gated_seconds=gated))
+        session = Session(model, PipelineConfig.for_model(model.metadata), sure)
+        for msg in frames:
+            session.feed(msg)
+        stats = session.stats()
+        assert stats.windows == 0 and stats.samples_accepted == 0  # the network saw nothing
+        published[gated] = session.current()
+    waiting, alone = published[10], published[0]
+    assert waiting.mass_kg is None and waiting.fit_mass_kg == alone.fit_mass_kg
+    assert alone.state == "converged" and alone.source == "fit"
+    assert alone.mass_kg is not None
+    assert abs(alone.mass_kg - 9300.0) < 0.015 * 9300.0

@@ -209,11 +209,12 @@ def test_without_accelerometer_the_fit_reads_the_settled_gated_seconds_only() ->
 
 
 def test_the_fit_waits_for_seconds_of_the_networks_gate_where_asked() -> None:
-    """`min_gated_seconds`: seconds the network's gate did not pass (a lower gear, say) make the
-    fit sure but not publishable; it is once enough settled gated seconds come in."""
+    """`min_gated_seconds` (10 by default): seconds the network's gate did not pass (a lower
+    gear, say) make the fit sure but not publishable; it is once enough settled gated seconds
+    come in."""
     t, x, aux = _drive(9000.0, seconds=300)
-    config = TripFitConfig(min_gated_seconds=20)
-    lower, waiting = TripFit(), TripFit(config=config)
+    lower = TripFit(config=TripFitConfig(min_gated_seconds=0))
+    waiting = TripFit(config=TripFitConfig(min_gated_seconds=20))
     for fit in (lower, waiting):
         _feed(fit, t, x, aux, gated=False)
     sure = lower.estimate()
@@ -266,8 +267,8 @@ def test_a_new_load_that_agrees_takes_the_earlier_seconds_back() -> None:
     assert last is not None and last.seconds >= 258
     assert last.mass_kg == pytest.approx(9000.0, rel=0.01)
     assert fit.publishable(last)
-    # with carry_sigmas 0 (the default) the new load starts afresh
-    _, alone = _two_loads(9000.0, 9000.0)
+    # with carry_sigmas 0 the new load starts afresh
+    _, alone = _two_loads(9000.0, 9000.0, TripFitConfig(carry_sigmas=0.0))
     assert all(e is None or e.seconds <= 60 for e in alone)
 
 

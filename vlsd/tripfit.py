@@ -96,8 +96,13 @@ class TripFitConfig:
     min_seconds: int = 20  # 1-s observations at least before anything is published
     # of them, seconds the network's gate passed (settled, as the wheel speed's fit counts
     # them) before the fit is published: the lower gears' seconds alone are less right than
-    # their standard error says (the torque map's error over their operating points)
-    min_gated_seconds: int = 0
+    # their standard error says (the torque map's error over their operating points). Reading
+    # every accelerometer frame, the fit is sure within the tailored WLTC's city driving, 1-1.6 %
+    # off (tuning seed 14, 6 masses, 7 conditions: flat 1.15 %, worst 1.88 %); from 10 gated
+    # seconds, the network there to agree on the flat, and the seconds before a stop carried:
+    # flat 0.61 %, worst 2.15 % (tail wind), first estimates after 15-52 s of gated driving,
+    # 16-26 s on hills (bench/published.py; seed 16, 3 masses: flat 0.59 %, worst 1.75 %)
+    min_gated_seconds: int = 10
     # the accelerometer's fit is used once it has this share of the wheel fit's seconds
     min_accelerometer_share: float = 0.5
     # a term in the speed as well: a steady wind w adds rho CdA w v to the drag (and a constant),
@@ -122,12 +127,12 @@ class TripFitConfig:
     # before it count again while the new load's own fit, with min_seconds and within
     # carry_max_se_pct, agrees with theirs within carry_sigmas of the two standard errors (the
     # torque map's error is the same truck's on both sides and does not count). Asked again
-    # each second. 0 sigmas (the default): every new load starts afresh. With 2 sigmas and 1 %
-    # the held-out evaluation's first estimates came at 29-116 s of gated driving instead of
-    # 54-134 s, but on the flat the worst error rose from 0.81 to 1.11 %: the fit is published
-    # earlier, while its lower gears' seconds weigh more, which makes it less right than its
-    # standard error says (README, "On hills and in wind").
-    carry_sigmas: float = 0.0
+    # each second; 0 sigmas: every new load starts afresh. Before the fit waited for
+    # min_gated_seconds, 2 sigmas took the held-out flat from 0.81 to 1.11 % (published from
+    # the lower gears' seconds alone); since, on tuning seeds 14 and 16 the first estimate on
+    # hills came after 31-40 s of gated driving not carried (min_gated_seconds 20) and after
+    # 16-26 s carried (10); README, "On hills and in wind"
+    carry_sigmas: float = 2.0
     carry_max_se_pct: float = 1.0
 
     def __post_init__(self) -> None:
