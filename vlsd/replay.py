@@ -102,7 +102,7 @@ def explain(stats: SessionStats, config: PipelineConfig, frames: int | None = No
         text += f" ({stats.samples_accepted} samples passed, never a whole window in a row)"
     text += f"; samples refused for {_share(rejections)}"
     top = max(rejections, key=lambda k: rejections[k])
-    if top == "stale:accel_mps2" and config.accel_source != "wheel":
+    if top == "stale:accel_mps2" and not config.accel_from_wheel:
         text += f" (no {config.accel_source.upper()} acceleration: try --accel-source wheel)"
     elif top == "no_reference_torque":
         text += " (no EC1 reference torque: give --reference-torque-nm)"

@@ -24,7 +24,7 @@ from vlsd.model import LstmModel, load_model
 from vlsd.pipeline import Pipeline, PipelineConfig
 from vlsd.pipeline.core import BACKWARD_TOLERANCE_S, FitSample, usable_time
 from vlsd.pipeline.reasons import explain_conditions
-from vlsd.pipeline.signals import ACCEL_GROUPS, SignalReport
+from vlsd.pipeline.signals import SignalReport
 from vlsd.pipeline.windows import Window
 from vlsd.tripfit import TripFit
 from vlsd.truck import REFERENCE_TRUCK, TruckParams
@@ -218,7 +218,7 @@ class Session:
             calibration,
             config.gated_gears,
             self._observe_dt,
-            sensed_period_mean=config.accel_source not in ACCEL_GROUPS,  # Signals.accelerations
+            sensed_period_mean=config.accel_from_wheel,  # Signals.accelerations
         )
         self._messages = 0
         self._not_fed: Counter[str] = Counter()  # error frames, 11-bit or remote frames

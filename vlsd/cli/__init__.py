@@ -11,10 +11,13 @@ import logging
 import os
 import sys
 import traceback
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vlsd import __version__
 from vlsd.errors import DataError, UsageError, VlsdError
+
+if TYPE_CHECKING:
+    from vlsd.aggregate import AggregateConfig
 
 # name -> (module under vlsd.cli, the line `vlsd --help` shows for it)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -115,6 +118,29 @@ def chosen_model(given: str | None, truck: str = "class2-rigid") -> str:
             "give --model PATH"
         )
     return str(path)
+
+
+def log_config(
+    config_file: str | None, published_from: str | None = None
+) -> tuple[dict[str, Any], AggregateConfig]:
+    """What replaying a log takes from the daemon's configuration file (`--config`): the truck
+    section's pipeline settings (`TruckConfig.log_settings`: sources, gearbox, driveline,
+    reference torque) and the aggregation section (an `AggregateConfig`), `published_from`
+    over it where given; without a file, no settings and the defaults."""
+    from dataclasses import replace
+
+    from vlsd.aggregate import AggregateConfig
+    from vlsd.config import load_config
+
+    settings: dict[str, Any] = {}
+    aggregate = AggregateConfig()
+    if config_file is not None:
+        daemon = load_config(config_file)
+        settings = daemon.truck.log_settings()
+        aggregate = daemon.aggregate_config()
+    if published_from is not None:
+        aggregate = replace(aggregate, published_from=published_from)
+    return settings, aggregate
 
 
 def chosen_command(argv: list[str]) -> str:

@@ -17,7 +17,7 @@ from typing import Any
 
 from vlsd import models
 from vlsd.aggregate import PUBLISHED_FROM
-from vlsd.cli import COMMANDS, add_truck_option, chosen_model
+from vlsd.cli import COMMANDS, add_truck_option, chosen_model, log_config
 from vlsd.errors import UsageError, check_writable
 
 FLUSH_S = 30.0  # wall time between rewrites of the table while the batch runs
@@ -108,10 +108,6 @@ def _job(
     settings, the publishing rule, the profile's truck and the grade model paired with the
     model (checked here, once, as each task's session will: DataError, one line); with
     `config_file`, the daemon's truck and aggregation sections (`published_from` over it)."""
-    from dataclasses import replace
-
-    from vlsd.aggregate import AggregateConfig
-    from vlsd.config import load_config
     from vlsd.fleet.trips import FleetJob
     from vlsd.model.file import read_metadata
     from vlsd.pipeline.config import PipelineConfig
@@ -121,17 +117,11 @@ def _job(
     profile = load_profile(truck or DEFAULT_PROFILE)
     metadata = read_metadata(path)
     check_model_profile(metadata, profile, f"model {path}")
-    daemon = None if config_file is None else load_config(config_file)
-    settings: dict[str, Any] = {"reference_torque_nm": None}
-    if daemon is not None:
-        settings.update(daemon.truck.log_settings())
+    settings, aggregate = log_config(config_file, published_from)
     try:
-        config = PipelineConfig.for_model(metadata, **settings)
+        config = PipelineConfig.for_model(metadata, **{"reference_torque_nm": None, **settings})
     except ValueError as exc:
         raise UsageError(str(exc)) from None
-    aggregate = None if daemon is None else daemon.aggregation
-    if published_from is not None:
-        aggregate = replace(aggregate or AggregateConfig(), published_from=published_from)
     grade_path = None
     if grade_model is not None:  # the pair's own check, as each task's session makes it
         from vlsd.model import load_model

@@ -19,14 +19,14 @@ import time
 from collections.abc import Iterator
 from contextlib import ExitStack
 from dataclasses import replace
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import can
 
 from vlsd import models
 from vlsd.aggregate import PUBLISHED_FROM, ActivationRule, AggregateConfig, Published
 from vlsd.calibration import calibration_for
-from vlsd.cli import add_command, add_truck_option, chosen_model, require_extra
+from vlsd.cli import add_command, add_truck_option, chosen_model, log_config, require_extra
 from vlsd.errors import UsageError, check_writable
 from vlsd.logs import log_format
 from vlsd.model.file import read_metadata
@@ -36,9 +36,6 @@ from vlsd.replay import Replay, read_truth, replay_log, window_record
 from vlsd.replay_plot import Trace, plot
 from vlsd.session import Session, WindowEstimate
 from vlsd.truck.profile import check_model_profile, load_profile
-
-if TYPE_CHECKING:
-    from vlsd.config import DaemonConfig
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -119,10 +116,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_do_replay)
 
 
-def _truck_settings(args: argparse.Namespace, daemon: DaemonConfig | None) -> dict[str, Any]:
-    """Sources, gearbox and reference torque from the daemon's truck section (--config), then
-    --source and --gearbox over them."""
-    out: dict[str, Any] = {} if daemon is None else daemon.truck.log_settings()
+def _truck_settings(args: argparse.Namespace, out: dict[str, Any]) -> dict[str, Any]:
+    """Sources, gearbox and reference torque from the daemon's truck section (`out`, from
+    --config), then --source and --gearbox over them."""
     if args.reference_torque_nm is not None:
         out["reference_torque_nm"] = args.reference_torque_nm
     sources: dict[str, int] = out.get("sources", {})
@@ -146,12 +142,9 @@ def _truck_settings(args: argparse.Namespace, daemon: DaemonConfig | None) -> di
     return out
 
 
-def _aggregate(args: argparse.Namespace, daemon: DaemonConfig | None) -> AggregateConfig:
-    """The daemon's aggregation settings (--config; else the defaults), with --published-from
-    and --max-grade-pct over them."""
-    aggregate = daemon.aggregate_config() if daemon is not None else AggregateConfig()
-    if args.published_from is not None:
-        aggregate = replace(aggregate, published_from=args.published_from)
+def _aggregate(args: argparse.Namespace, aggregate: AggregateConfig) -> AggregateConfig:
+    """The daemon's aggregation settings (from --config, --published-from over them) with
+    --max-grade-pct over them."""
     if args.max_grade_pct is not None:
         try:
             activation = replace(aggregate.activation, max_grade_pct=args.max_grade_pct)
@@ -188,12 +181,8 @@ def _do_replay(args: argparse.Namespace) -> int:
         overrides: dict[str, Any] = {"reference_torque_nm": args.reference_torque_nm}
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source
-        daemon = None
-        if args.config is not None:
-            from vlsd.config import load_config
-
-            daemon = load_config(args.config)
-        overrides.update(_truck_settings(args, daemon))
+        settings, aggregate = log_config(args.config, args.published_from)
+        overrides.update(_truck_settings(args, settings))
         metadata = read_metadata(model_path)
         profile = load_profile(args.truck)
         check_model_profile(metadata, profile, f"model {model_path}")
@@ -204,7 +193,7 @@ def _do_replay(args: argparse.Namespace) -> int:
             config = PipelineConfig.for_model(metadata, **overrides)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        aggregate = _aggregate(args, daemon)
+        aggregate = _aggregate(args, aggregate)
         grade_model = None
         if args.grade_model is not None:
             grade_model = models.load_grade_model(args.grade_model, profile)

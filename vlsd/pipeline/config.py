@@ -22,8 +22,8 @@ DEFAULT_ACCEL_SOURCE = "wheel"
 DEFAULT_STALENESS_S = {
     "speed_mps": 0.35,  # CCVS1, 100 ms
     "accel_mps2": 0.15,  # VDC2 10 ms / ACCS 20 ms; derived: from CCVS1
-    "sensed_accel_mps2": 0.15,  # VDC2, 10 ms, the last frame held (who sends it)
-    # the same, averaged over a sample period (the trip fit's accelerometer, the grade input)
+    # VDC2 (10 ms) averaged over a sample period, besides the wheel speed's acceleration: the
+    # trip fit's accelerometer and the grade input
     "sensed_mean_mps2": 0.15,
     "engine_speed_rpm": 0.15,  # EEC1, 10-20 ms
     "actual_torque_pct": 0.15,  # EEC1
@@ -127,6 +127,13 @@ class PipelineConfig:
                 f"Expected min_speed_kmh < max_speed_kmh, but got {self.min_speed_kmh} and "
                 f"{self.max_speed_kmh}."
             )
+
+    @property
+    def accel_from_wheel(self) -> bool:
+        """The network's acceleration is the wheel speed's slope (the shipped models'): the
+        accelerometer, where a truck sends one, is then read averaged over each sample period,
+        for the trip fit's grade (vlsd.pipeline.signals.SENSED_MEAN)."""
+        return self.accel_source == "wheel"
 
     @property
     def gated_gears(self) -> tuple[int, ...]:

@@ -18,7 +18,6 @@ from vlsd.pipeline.gate import REASONS, REQUIRED, Gate
 from vlsd.pipeline.grade import AccelOffset, grade_column
 from vlsd.pipeline.signals import (
     ACCEL_GROUPS,
-    SENSED_ACCEL,
     SENSED_GROUP,
     SENSED_MEAN,
     SOURCE_GROUPS,
@@ -49,18 +48,17 @@ class Pipeline:
         self.codec = codec or Codec.default()
         cfg = self.config
         tracked = dict(TRACKED)
-        if cfg.accel_source in ACCEL_GROUPS:
+        if not cfg.accel_from_wheel:
             tracked[(ACCEL_GROUPS[cfg.accel_source], "accel_mps2")] = "accel_mps2"
-        else:  # the accelerometer too, for the trip fit's grade (never gated on)
-            tracked[(SENSED_GROUP, "accel_mps2")] = SENSED_ACCEL
         by_group: dict[str, list[tuple[str, str]]] = {}  # group -> [(codec feature, signal)]
         for (group, feature), name in tracked.items():
             by_group.setdefault(group, []).append((feature, name))
         names = [*tracked.values(), "accel_mps2"]
-        # the accelerometer once more, averaged: for the grade input (vlsd.pipeline.grade) and,
-        # where the network's acceleration is the wheel speed's slope, the trip fit
-        if cfg.grade_input or cfg.accel_source not in ACCEL_GROUPS:
-            by_group[SENSED_GROUP].append(("accel_mps2", SENSED_MEAN))
+        # the accelerometer averaged over each sample period (never gated on): for the grade
+        # input (vlsd.pipeline.grade) and, where the network's acceleration is the wheel speed's
+        # slope, the trip fit's grade
+        if cfg.grade_input or cfg.accel_from_wheel:
+            by_group.setdefault(SENSED_GROUP, []).append(("accel_mps2", SENSED_MEAN))
             names.append(SENSED_MEAN)
         # pgn -> (group cut down to the fields read, so a frame decodes only those; its
         # configured source or None; [(codec feature, signal name)])
@@ -75,7 +73,7 @@ class Pipeline:
         groups = {name: group for (group, _), name in tracked.items()}
         groups.setdefault("accel_mps2", "CCVS1")
         groups[SENSED_MEAN] = SENSED_GROUP
-        span = cfg.derived_accel_span_s if cfg.accel_source == "wheel" else None
+        span = cfg.derived_accel_span_s if cfg.accel_from_wheel else None
         self._dt = 1.0 / cfg.sample_rate_hz
         self._signals = Signals(
             tuple(dict.fromkeys(names)),

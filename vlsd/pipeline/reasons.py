@@ -44,7 +44,7 @@ def _signal_sentence(
     kind, name = reason.split(":", 1)
     report = signals.get(name)
     if name == "accel_mps2":
-        if config.accel_source == "wheel":
+        if config.accel_from_wheel:
             speed = signals.get("speed_mps")
             if speed is None or not speed.valid_from:
                 return "acceleration not derived: no valid wheel-based speed"

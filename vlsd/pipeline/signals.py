@@ -34,13 +34,11 @@ TRACKED = {
 }
 ACCEL_GROUPS = {"vdc2": "VDC2", "accs": "ACCS"}  # accel_source -> its group ("wheel": CCVS1)
 # The accelerometer read besides the wheel speed when the network's acceleration is derived from
-# wheel speed: it senses g sin(grade) too, which the trip fit (vlsd.tripfit) needs.
-SENSED_ACCEL = "sensed_accel_mps2"
+# wheel speed: it senses g sin(grade) too, which the trip fit (vlsd.tripfit) and the grade input
+# (vlsd.pipeline.grade) need. It is averaged over each sample period (`MeanSignal`): every
+# 10-ms frame counts, not the last before the tick alone; its noise is most of the trip fit's
+# residual (the simulated VDC2's 0.05 m/s^2 and 0.1 m/s^2 steps, times the mass).
 SENSED_GROUP = "VDC2"
-# The same accelerometer averaged over each sample period (`MeanSignal`): every 10-ms frame
-# counts, not the last before the tick alone. The grade input reads it (vlsd.pipeline.grade),
-# and so does the trip fit, whose residual it mostly is (the simulated VDC2's noise of
-# 0.05 m/s^2 and 0.1 m/s^2 steps, times the mass).
 SENSED_MEAN = "sensed_mean_mps2"
 TRACKED_GROUPS = tuple(dict.fromkeys(group for group, _ in TRACKED))  # each once, in order
 # Every single-frame group the pipeline may read: the daemon's receive filters and the config's
@@ -430,7 +428,6 @@ class Signals:
 __all__ = [
     "ACCEL_GROUPS",
     "REFERENCE_TORQUE_RANGE_NM",
-    "SENSED_ACCEL",
     "SENSED_GROUP",
     "SENSED_MEAN",
     "SOURCE_GROUPS",
