@@ -170,6 +170,10 @@ BAD = [
         "aggregation: {fit: {min_gated_seconds: -1}}",
         "aggregation.fit.min_gated_seconds: expected an integer 0..100000, but got -1",
     ),
+    (
+        "aggregation: {network_wait_gated_s: -5}",
+        "aggregation.network_wait_gated_s: expected a number 0..3600, but got -5",
+    ),
     ("verbose: true", "verbose: expected one of bus, j1939, truck"),
     ("- bus\n- truck\n", "config: expected a mapping of keys at the top level, but got a list"),
     ("? [a, b]\n: 1\n", "config: expected a name as each key, but got a list on line 1"),

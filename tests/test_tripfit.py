@@ -342,6 +342,28 @@ def test_the_taper_takes_the_network_out_smoothly_as_the_fit_moves_away() -> Non
         assert values[0][1] == "both"
 
 
+def test_the_fit_alone_waits_for_a_network_taking_the_roads_windows() -> None:
+    def gated_fit(mass: float, gated: int) -> FitEstimate:
+        return FitEstimate(mass, 40.0, 100, "accelerometer", 0.0, gated_seconds=gated)
+
+    flat_aux = np.zeros((len(GOOD), 2))  # a steady speed, the accelerometer sensing no grade
+    hill_aux = flat_aux + [0.0, 0.3]  # 3 % of grade: a flat-road network's windows refused
+    for waits in (0.0, 20.0):
+        agg = Aggregator(AggregateConfig(activation=RULE, network_wait_gated_s=waits))
+        assert agg.add_window(10.0, 9000.0, GOOD, flat_aux)  # one window: not converged
+        agg.add_fit(gated_fit(9300.0, 12), publishable=True)
+        assert agg.current().mass_kg == (None if waits else 9300.0)
+        agg.add_fit(gated_fit(9300.0, 20), publishable=True)  # waited long enough
+        assert (agg.current().mass_kg, agg.current().source) == (9300.0, "fit")
+    # on a hill the network's latest window is refused for its grade: the fit does not wait
+    agg = Aggregator(AggregateConfig(activation=RULE, network_wait_gated_s=20.0))
+    agg.add_window(10.0, 9000.0, GOOD, flat_aux)
+    assert not agg.add_window(14.0, 9000.0, GOOD, hill_aux)
+    assert agg.last_reason == "on_grade"
+    agg.add_fit(gated_fit(9300.0, 12), publishable=True)
+    assert agg.current().mass_kg == 9300.0
+
+
 def test_published_from_network_and_fit_ignore_the_other() -> None:
     net = Aggregator(AggregateConfig(activation=RULE, published_from="network"))
     fit = Aggregator(AggregateConfig(activation=RULE, published_from="fit"))

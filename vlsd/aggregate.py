@@ -220,6 +220,12 @@ class AggregateConfig:
     # share of the mass as its standard deviation, against the fit's standard error and
     # fit_floor_pct
     network_floor_pct: float = 0.5
+    # "fused": while the network is taking the road's windows (the latest one used, none
+    # refused for the grade) but has not converged yet, the fit alone waits for it until it has
+    # this many seconds of the network's gate (0: it does not wait). On the flat the network is
+    # the surer of the two in its first seconds (the fit's lower-gear seconds carry the torque
+    # map's error); on hills its windows are refused and the fit is published as before.
+    network_wait_gated_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.min_windows < 1 or self.history < 1:
@@ -247,6 +253,7 @@ class AggregateConfig:
             "agreement_taper_sigmas",
             "fit_floor_pct",
             "network_floor_pct",
+            "network_wait_gated_s",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
@@ -398,7 +405,8 @@ class Aggregator:
         agree, taper = cfg.agreement_sigmas, cfg.agreement_taper_sigmas
         if off >= agree + taper or (off > agree and not fit_ok):
             # the network where the fit does not contradict it, or the fit alone
-            return (fit.mass_kg, fit.se_kg, "fit") if fit_ok else None
+            waits = not net_ok and self._waits(fit)
+            return (fit.mass_kg, fit.se_kg, "fit") if fit_ok and not waits else None
         assert estimate is not None and spread is not None
         if not fit_ok:
             return estimate, spread, "network"
@@ -412,6 +420,16 @@ class Aggregator:
             w *= (agree + taper - off) / taper
         spread_kg = math.sqrt(w * w * var_n + (1 - w) ** 2 * var_f)
         return w * estimate + (1 - w) * fit.mass_kg, spread_kg, "both"
+
+    def _waits(self, fit: FitEstimate) -> bool:
+        """The fit alone waits for a network (not converged yet) that is taking the road's
+        windows, until the fit has `network_wait_gated_s` of gated seconds."""
+        return (
+            self._used > 0
+            and self.last_reason is None
+            and self._converged is None
+            and fit.gated_seconds < self.config.network_wait_gated_s
+        )
 
     def _within(self, mass_kg: float) -> bool:
         bounds = self.config.mass_bounds_kg

@@ -504,6 +504,9 @@ def _aggregation(sec: _Section) -> AggregateConfig | None:
         ),
         "fit_floor_pct": sec.real("fit_floor_pct", d.fit_floor_pct, 0.0, 100.0),
         "network_floor_pct": sec.real("network_floor_pct", d.network_floor_pct, 0.0, 100.0),
+        "network_wait_gated_s": sec.real(
+            "network_wait_gated_s", d.network_wait_gated_s, 0.0, 3600.0
+        ),
         "min_windows": sec.integer("min_windows", d.min_windows, 1, 1000),
         "max_spread_pct": sec.real("max_spread_pct", d.max_spread_pct, 0.0, 100.0, lo_open=True),
         "history": sec.integer("history", d.history, 1, 10_000),
