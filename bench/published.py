@@ -58,8 +58,9 @@ RULES: Mapping[str, AggregateConfig] = {
     ),
     "fused, fit after 20 s gated": replace(DEFAULT, fit=replace(DEFAULT.fit, min_gated_seconds=20)),
     "fused, fit sure at 0.5 %": replace(DEFAULT, fit=replace(DEFAULT.fit, max_se_pct=0.5)),
-    # the fit alone waits for a network taking the road's windows, up to 20 / 25 gated s
-    "fused, fit waits for the network 20 s": replace(DEFAULT, network_wait_gated_s=20.0),
+    # the fit alone waits for a network taking the road's windows: not at all (the default
+    # before), up to 20 gated s (the default), up to 25
+    "fused, fit does not wait for the network": replace(DEFAULT, network_wait_gated_s=0.0),
     "fused, fit waits for the network 25 s": replace(DEFAULT, network_wait_gated_s=25.0),
     "fit": replace(DEFAULT, published_from="fit"),
     "fused, intercept only": replace(DEFAULT, fit=replace(DEFAULT.fit, speed_term=False)),

@@ -128,7 +128,7 @@ aggregation:
   # fused: while the network is taking the road's windows (the latest used, not refused for
   # its grade) but has not converged, the fit alone waits for it until the fit has this many
   # seconds of the network's gate (0: it does not wait)
-  network_wait_gated_s: 0.0
+  network_wait_gated_s: 20.0
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds
   # of its own driving, min_gated_seconds of them through the network's gate (the lower gears'
   # seconds alone are less right than their standard error says); the accelerometer's fit once

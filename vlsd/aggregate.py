@@ -220,12 +220,15 @@ class AggregateConfig:
     # share of the mass as its standard deviation, against the fit's standard error and
     # fit_floor_pct
     network_floor_pct: float = 0.5
-    # "fused": while the network is taking the road's windows (the latest one used, none
-    # refused for the grade) but has not converged yet, the fit alone waits for it until it has
+    # "fused": while the network is taking the road's windows (the latest one used, not
+    # refused for its grade) but has not converged yet, the fit alone waits for it until it has
     # this many seconds of the network's gate (0: it does not wait). On the flat the network is
     # the surer of the two in its first seconds (the fit's lower-gear seconds carry the torque
-    # map's error); on hills its windows are refused and the fit is published as before.
-    network_wait_gated_s: float = 0.0
+    # map's error); on hills its windows are refused and the fit is published as before. Tuning
+    # seeds 14 and 16 (bench/published.py, 6 + 3 masses, 7 conditions): flat 0.61 -> 0.60 % and
+    # 0.59 -> 0.47 %, first estimates on the flat and in wind 6-9 s later (at most 24 s of gated
+    # driving), hills and grades unchanged; 25 s gave the same
+    network_wait_gated_s: float = 20.0
 
     def __post_init__(self) -> None:
         if self.min_windows < 1 or self.history < 1:
