@@ -125,9 +125,10 @@ aggregation:
   agreement_taper_sigmas: 2.0
   fit_floor_pct: 1.5
   network_floor_pct: 0.5
-  # fused: while the network is taking the road's windows (the latest used, not refused for
-  # its grade) but has not converged, the fit alone waits for it until the fit has this many
-  # seconds of the network's gate (0: it does not wait)
+  # fused: while the network is taking the road's windows (its latest window used by the
+  # activation rule) but has not converged, the fit alone waits for it until the fit has this
+  # many seconds of the network's gate (0: it does not wait; on hills the windows are refused
+  # for their grade and the fit does not wait)
   network_wait_gated_s: 20.0
   # The trip fit is published when its standard error is within max_se_pct, after min_seconds
   # of its own driving, min_gated_seconds of them through the network's gate (the lower gears'

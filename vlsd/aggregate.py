@@ -220,8 +220,8 @@ class AggregateConfig:
     # share of the mass as its standard deviation, against the fit's standard error and
     # fit_floor_pct
     network_floor_pct: float = 0.5
-    # "fused": while the network is taking the road's windows (the latest one used, not
-    # refused for its grade) but has not converged yet, the fit alone waits for it until it has
+    # "fused": while the network is taking the road's windows (its latest window used by the
+    # activation rule) but has not converged yet, the fit alone waits for it until it has
     # this many seconds of the network's gate (0: it does not wait). On the flat the network is
     # the surer of the two in its first seconds (the fit's lower-gear seconds carry the torque
     # map's error); on hills its windows are refused and the fit is published as before. Tuning
