@@ -54,10 +54,10 @@ class Pipeline:
         for (group, feature), name in tracked.items():
             by_group.setdefault(group, []).append((feature, name))
         names = [*tracked.values(), "accel_mps2"]
-        # the accelerometer averaged over each sample period (never gated on): for the grade
-        # input (vlsd.pipeline.grade) and, where the network's acceleration is the wheel speed's
-        # slope, the trip fit's grade
-        if cfg.grade_input or cfg.accel_from_wheel:
+        # where the network's acceleration is the wheel speed's slope (always so with the grade
+        # input), the accelerometer averaged over each sample period, never gated on: the trip
+        # fit's grade and the grade input (vlsd.pipeline.grade)
+        if cfg.accel_from_wheel:
             by_group.setdefault(SENSED_GROUP, []).append(("accel_mps2", SENSED_MEAN))
             names.append(SENSED_MEAN)
         # pgn -> (group cut down to the fields read, so a frame decodes only those; its
