@@ -456,3 +456,78 @@ def test_an_accelerometer_averaged_over_each_period_is_centred_on_the_tick() -> 
         errors[name] = 100 * (est.mass_kg / 9000.0 - 1)
     assert abs(errors["mean"] - errors["tick"]) > 1.0, errors
     assert abs(errors["centred"] - errors["tick"]) < 0.3, errors
+
+
+def _troubled_samples(seed: int) -> list[tuple[float, tuple[float, ...], bool]]:
+    """A trip fit's samples with everything its seconds may meet: gaps, stretches below its
+    speed, seconds without the accelerometer, a gear too heavy for the fit, the network's gate
+    opening and closing."""
+    rng = np.random.default_rng(seed)
+    t, x, aux = _drive(9000.0, seconds=260, seed=seed)
+    keep = np.ones(len(t), dtype=bool)
+    for start in rng.integers(0, len(t) - 40, 12):  # gaps of 0.2-3 s
+        keep[start : start + rng.integers(2, 30)] = False
+    slow = rng.integers(0, len(t) - 40, 6)
+    for start in slow:
+        x[start : start + rng.integers(1, 25), FEATURES.index("speed_mps")] = 5.0
+    for start in rng.integers(0, len(t) - 40, 6):
+        aux[start : start + rng.integers(1, 40), 1] = math.nan
+    heavy = rng.integers(0, len(t) - 60)  # first gear's engine speed: a heavy gear's seconds
+    x[heavy : heavy + 50, FEATURES.index("engine_speed_rpm")] *= 8.0
+    gated = rng.random(len(t)) > 0.03
+    for start in rng.integers(0, len(t) - 40, 8):
+        gated[start : start + rng.integers(5, 60)] = False
+    return [
+        (float(t[k]), (*x[k].tolist(), *aux[k].tolist()), bool(gated[k]))
+        for k in np.flatnonzero(keep)
+    ]
+
+
+@pytest.mark.parametrize("centred", [False, True])
+@pytest.mark.parametrize("seed", [3, 4])
+def test_samples_on_arrays_equal_one_at_a_time(centred: bool, seed: int) -> None:
+    """`add_samples` (the bulk path's, a batch of steps on arrays) gives what a session's
+    sample-by-sample steps give: per step whether it took a second and the estimate after it,
+    across batches that end anywhere (mid-second, mid-run) and new loads between them."""
+    samples = _troubled_samples(seed)
+    rng = np.random.default_rng(seed + 100)
+    sizes = rng.choice([0, 1, 1, 1, 1, 2, 3], size=len(samples))  # samples per step
+    ends = np.cumsum(sizes)
+    ends = ends[ends <= len(samples)].tolist()
+    one, batched = (TripFit(config=CARRY, sensed_period_mean=centred) for _ in range(2))
+    want, got = [], []
+    start, step = 0, 0
+    carried = False  # an estimate with more seconds than its load's own
+    while step < len(ends):
+        batch = ends[step : step + int(rng.integers(1, 90))]
+        for end in batch:
+            seconds = one.seconds
+            for sample in samples[start:end]:
+                one.add_sample(*sample)
+            took = one.seconds != seconds
+            want.append((took, one.estimate() if took else None))
+            est = want[-1][1]
+            carried |= est is not None and est.seconds > one.seconds
+            start = end
+        first = ends[step - 1] if step else 0
+        got += batched.add_samples(samples[first : batch[-1]], [e - first for e in batch])
+        step += len(batch)
+        if rng.random() < 0.1:  # a loading stop
+            one.new_load()
+            batched.new_load()
+    assert sum(took for took, _ in want) > 100
+    assert carried
+    assert len(got) == len(want)
+    for k, ((took, est), (took_b, est_b)) in enumerate(zip(want, got, strict=True)):
+        assert took == took_b, k
+        if est is None or est_b is None:
+            assert est is est_b, k
+            continue
+        assert (est.seconds, est.source, est.gated_seconds) == (
+            est_b.seconds,
+            est_b.source,
+            est_b.gated_seconds,
+        ), k
+        for a, b in ((est.mass_kg, est_b.mass_kg), (est.se_kg, est_b.se_kg)):
+            assert a == pytest.approx(b, rel=1e-12), k
+    assert one.estimate() == pytest.approx(batched.estimate())

@@ -55,13 +55,14 @@ own seed).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from vlsd.pipeline.config import FEATURES
+from vlsd.pipeline.core import FitSample
 from vlsd.pipeline.windows import AUX
 from vlsd.rls import DrivelineModel
 from vlsd.truck import REFERENCE_TRUCK, TruckParams
@@ -216,6 +217,34 @@ class _Sums:
             ay[i] += ai * y
         self.yy += y * y
 
+    def add_many(self, z: np.ndarray, a: np.ndarray, y: np.ndarray) -> Callable[[int], _Sums]:
+        """`add` for each row of z and a (rows x k) and y, in order (numpy's cumulative sums
+        add in the same order as `add`); a call that gives the sums after the first c rows."""
+        m, k = len(y), self.k
+        z, a, y = z.reshape(m, k), a.reshape(m, k), y.reshape(m)
+
+        def running(start: list[float], terms: np.ndarray) -> list[list[float]]:
+            return np.cumsum(np.vstack([np.asarray(start)[None], terms]), axis=0).tolist()
+
+        za = running(self.za, (z[:, :, None] * a[:, None, :]).reshape(m, k * k))
+        zz = running(self.zz, (z[:, :, None] * z[:, None, :]).reshape(m, k * k))
+        aa = running(self.aa, (a[:, :, None] * a[:, None, :]).reshape(m, k * k))
+        zy, ay = running(self.zy, z * y[:, None]), running(self.ay, a * y[:, None])
+        yy = running([self.yy], (y * y)[:, None])
+        n0 = self.n
+
+        def after(c: int) -> _Sums:
+            out = _Sums(k)
+            out.n = n0 + c
+            out.za, out.zz, out.aa, out.zy, out.ay = za[c], zz[c], aa[c], zy[c], ay[c]
+            out.yy = yy[c][0]
+            return out
+
+        last = after(m)
+        self.n, self.yy = last.n, last.yy
+        self.za, self.zz, self.aa, self.zy, self.ay = last.za, last.zz, last.aa, last.zy, last.ay
+        return after
+
     def __add__(self, other: _Sums) -> _Sums:
         """The sums of both fits' observations (one fit of them all)."""
         out = _Sums(self.k)
@@ -299,6 +328,15 @@ def _inverse(m: list[float], k: int) -> list[float] | None:
     return inv.ravel().tolist()
 
 
+def _means(values: np.ndarray, n: int | None = None) -> np.ndarray:
+    """Each row's mean (rows x n), its values added first to last as `sum` adds a list."""
+    n = values.shape[1] if n is None else n
+    total = values[:, 0].copy()
+    for j in range(1, n):
+        total += values[:, j]
+    return total / n
+
+
 class TripFit:
     """Feed it samples (`add_sample`: the network's inputs and the pipeline's `aux`
     accelerations, `dt_s` apart where consecutive); `estimate()` gives the fit,
@@ -351,7 +389,7 @@ class TripFit:
         kept apart, to count again while the new load's own fit agrees with them
         (`TripFitConfig.carry_sigmas`)."""
         if self.config.carry_sigmas > 0:
-            sums, agrees = self._fitted_sums()  # with the earlier load's where they agree
+            sums, agrees = self._fitted_sums(self._sums)  # with the earlier load's where they agree
             # where this load could not tell yet (a power cycle right after a loading stop),
             # the earlier load's seconds stay what the next is compared with
             if agrees is not None or self._earlier is None:
@@ -367,6 +405,7 @@ class TripFit:
         self._last_t: float | None = None
         # (sensed_period_mean) the sample waiting for the next: time, row, gated
         self._waiting: tuple[float, tuple[float, ...], bool] | None = None
+        self._snapshots: Callable[[int], _LoadSums] | None = None  # (add_samples) sums so far
 
     @property
     def seconds(self) -> int:
@@ -418,6 +457,192 @@ class TripFit:
             block.clear()
             self._observe(whole[:, : len(FEATURES)], whole[:, len(FEATURES) :], settled)
 
+    def add_samples(
+        self, samples: Sequence[FitSample], ends: Sequence[int]
+    ) -> list[tuple[bool, FitEstimate | None]]:
+        """`add_sample` for each of `samples` in order, on arrays (the bulk path's: a whole
+        batch of a log's samples at once); `ends` split them into steps (increasing positions,
+        the last len(samples)). Per step: whether it took a second, and `estimate()` after it.
+        The same arithmetic in the same order as one sample at a time (tests/test_tripfit.py);
+        with a calibration, one at a time."""
+        if self.calibration is not None or not samples:
+            out = []
+            start = 0
+            for end in ends:
+                seconds = self.seconds
+                for sample in samples[start:end]:
+                    self.add_sample(*sample)
+                took = self.seconds != seconds
+                out.append((took, self.estimate() if took else None))
+                start = end
+            return out
+        t = np.array([s[0] for s in samples], dtype=np.float64)
+        rows = np.array([s[1] for s in samples], dtype=np.float64)
+        gated = np.array([s[2] for s in samples], dtype=bool)
+        at = np.arange(len(t))  # the sample whose adding adds each of those below
+        if self.sensed_period_mean:
+            t, rows, gated, at = self._period_means(t, rows, gated)
+        observed = self._blocks(t, rows, gated)
+        if observed is None:
+            counted_at = np.empty(0, np.int64)
+        else:
+            counted_at = at[self._observe_many(*observed)]
+        steps = np.searchsorted(np.asarray(ends), counted_at, side="right")
+        last_of: dict[int, int] = {}  # step -> its last second (among this call's)
+        for k, step in enumerate(steps.tolist()):
+            last_of[step] = k
+        out = []
+        for step in range(len(ends)):
+            last = last_of.get(step)
+            out.append((False, None) if last is None else (True, self._estimate_at(last)))
+        self._snapshots = None
+        return out
+
+    def _period_means(
+        self, t: np.ndarray, rows: np.ndarray, gated: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`add_sample`'s waiting for the next sample, on arrays: the samples that count now
+        (the one waiting before first), each with its accelerometer the mean of its period's and
+        the next's where the next follows, and the sample whose adding counts each."""
+        waiting, n = self._waiting, len(t)
+        if waiting is not None:
+            t_w, row_w, gated_w = waiting
+            t = np.concatenate(([t_w], t))
+            rows = np.vstack([np.asarray(row_w, dtype=np.float64), rows])
+            gated = np.concatenate(([gated_w], gated))
+        self._waiting = (float(t[-1]), tuple(rows[-1].tolist()), bool(gated[-1]))
+        counting = rows[:-1].copy()
+        follows = t[1:] - t[:-1] <= 1.5 * self.dt_s
+        mean = 0.5 * (rows[:-1][follows, _SENSED] + rows[1:][follows, _SENSED])
+        counting[follows, _SENSED] = mean
+        at = np.arange(len(counting)) + (0 if waiting is not None else 1)
+        assert len(at) == 0 or at[-1] == n - 1
+        return t[:-1], counting, gated[:-1], at
+
+    def _blocks(
+        self, t: np.ndarray, rows: np.ndarray, gated: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """`_add` on arrays: the whole seconds completed (their samples, whether settled for
+        the wheel speed's fit, and the sample each ends with), the state left as `_add` leaves
+        it; None where no sample was given."""
+        n = len(t)
+        if n == 0:
+            return None
+        dt = self.dt_s
+        block = self._block
+        prev_t = np.concatenate(([math.nan if self._last_t is None else self._last_t], t[:-1]))
+        gap = t - prev_t > 1.5 * dt
+        # the run of gated samples: it starts afresh after a gap or an ungated sample
+        was_gated = np.concatenate(([self._gated_since is not None], gated[:-1]))
+        starts = gated & (gap | ~was_gated)
+        pos = np.arange(n)
+        last_start = np.maximum.accumulate(np.where(starts, pos, -1))
+        carried_since = math.nan if self._gated_since is None else self._gated_since
+        since = np.where(last_start >= 0, t[np.maximum(last_start, 0)], carried_since)
+        since = np.where(gated, since, math.nan)
+        # the second so far: samples at speed, none across a gap or a sample below the speed
+        fast = rows[:, _SPEED] >= self._min_mps
+        slow_before = np.concatenate(([False], ~fast[:-1]))
+        new_run = gap | slow_before
+        new_run[0] = True
+        run_start = np.maximum.accumulate(np.where(new_run, pos, 0))
+        carried = len(block) if not gap[0] else 0
+        in_run = pos - run_start + np.where(run_start == 0, carried, 0)
+        per = self._per_block
+        ends = np.flatnonzero(fast & ((in_run + 1) % per == 0))
+        everything = np.vstack(
+            [np.array(block[:carried], dtype=np.float64).reshape(-1, rows.shape[1]), rows]
+        )
+        take = carried + ends[:, None] + np.arange(1 - per, 1)
+        seconds = everything[take]
+        first_t = t[ends] - (per - 1) * dt
+        settled = first_t - since[ends] >= self.config.wheel_settle_s - 0.5 * dt
+        # the state as `_add` leaves it
+        self._last_t = float(t[-1])
+        self._gated_since = None if math.isnan(since[-1]) else float(since[-1])
+        left = int(in_run[-1] + 1) % per if fast[-1] else 0
+        block.clear()
+        block.extend(tuple(r) for r in everything[carried + n - left : carried + n].tolist())
+        return seconds, settled, ends
+
+    def _observe_many(
+        self, seconds: np.ndarray, settled: np.ndarray, ends: np.ndarray
+    ) -> np.ndarray:
+        """`_observe` on arrays, for whole seconds (seconds x samples x columns): the sums and
+        the grade as it leaves them, the sums after each second counted kept for
+        `_estimate_at`; the samples (`ends`) that end the seconds counted."""
+        per = len(seconds[0]) if len(seconds) else self._per_block
+        columns = seconds.transpose(2, 0, 1)  # column x second x sample
+        speed, rpm = _means(columns[_SPEED]), _means(columns[_RPM])
+        wheel = _means(columns[len(FEATURES)])
+        sensed = _means(columns[len(FEATURES) + 1])
+        gears = [
+            self.model.params.nearest_gear(v, r, self._all_gears)
+            for v, r in zip(speed.tolist(), rpm.tolist(), strict=True)
+        ]
+        y = np.full(len(seconds), math.nan)
+        for gear in set(gears):
+            k = self._models.get(gear)
+            if k is None:  # a gear too heavy in its rotating parts for the fit
+                continue
+            mine = np.array([g == gear for g in gears])
+            force = k.net_force_n(
+                columns[_SPEED][mine], columns[_RPM][mine], columns[_TORQUE][mine]
+            )
+            y[mine] = _means(force, per) - k.m_rot * wheel[mine]
+        counted = np.flatnonzero(np.isfinite(wheel) & np.isfinite(y))
+        wheel, sensed, y, speed = wheel[counted], sensed[counted], y[counted], speed[counted]
+        settled = settled[counted]
+        sums = self._sums
+        seconds_before = sums.seconds
+        sums.seconds += len(counted)
+        one = np.ones(len(counted))
+        z = np.stack([wheel, one], axis=1)
+        wheel_fit = sums.wheel.add_many(z[settled], z[settled], y[settled])
+        # the accelerometer's fits: the seconds it read, the grade of the one before as well
+        read = np.flatnonzero(np.isfinite(sensed))
+        grade = sensed[read] - wheel[read]
+        carried = math.nan if self._grade is None else self._grade
+        before = np.concatenate(([carried], grade))[:-1]
+        if len(read):
+            self._grade = float(grade[-1])
+        both = np.isfinite(before)  # the grade is finite where the second read it
+        instruments = (wheel[read], wheel[read][both] + before[both])
+        kept = (read, read[both])
+        no_term, term = sums.accelerometer[0], sums.accelerometer[1]
+        fits = []
+        for instrument, rows, two, three in zip(instruments, kept, no_term, term, strict=True):
+            ones, v, s = one[rows], speed[rows], sensed[rows]
+            fits.append(
+                two.add_many(np.stack([instrument, ones], 1), np.stack([s, ones], 1), y[rows])
+            )
+            fits.append(
+                three.add_many(
+                    np.stack([instrument, v, ones], 1), np.stack([s, v, ones], 1), y[rows]
+                )
+            )
+        taken = [np.cumsum(settled)] + [
+            np.cumsum(np.isin(np.arange(len(counted)), rows)) for rows in kept for _ in (0, 1)
+        ]
+        counts = [c.tolist() for c in taken]
+
+        def snapshot(k: int) -> _LoadSums:
+            """This load's sums after the k-th second counted."""
+            at = [c[k] for c in counts]
+            pairs = {
+                0: (fits[0](at[1]), fits[2](at[3])),
+                1: (fits[1](at[2]), fits[3](at[4])),
+            }
+            return _LoadSums(wheel_fit(at[0]), pairs, seconds_before + k + 1)
+
+        self._snapshots = snapshot
+        return ends[counted]
+
+    def _estimate_at(self, k: int) -> FitEstimate | None:
+        """`estimate()` as it stood after the k-th second `add_samples` counted."""
+        assert self._snapshots is not None
+        return self._estimate_of(self._fitted_sums(self._snapshots(k))[0])
+
     def _observe(self, rows: np.ndarray, aux: np.ndarray, settled: bool) -> None:
         """One second's samples: the force per sample (the driveline model is not linear in
         torque), then the second's means (plain floats: a second is a handful of samples)."""
@@ -459,13 +684,13 @@ class TripFit:
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds, of this load's seconds and
         the earlier load's while they agree (`new_load`); None while undetermined."""
-        return self._estimate_of(self._fitted_sums()[0])
+        return self._estimate_of(self._fitted_sums(self._sums)[0])
 
-    def _fitted_sums(self) -> tuple[_LoadSums, bool | None]:
+    def _fitted_sums(self, sums: _LoadSums) -> tuple[_LoadSums, bool | None]:
         """This load's seconds, with the earlier load's where this load's own fit, with
         min_seconds and within carry_max_se_pct, agrees with theirs within carry_sigmas; and
         whether it agrees (None: no earlier load, or this load's own fit cannot tell yet)."""
-        sums, earlier = self._sums, self._earlier
+        earlier = self._earlier
         if earlier is None:
             return sums, None
         own = self._estimate_of(sums)

@@ -36,6 +36,7 @@ from vlsd.pipeline.core import MAX_TIMESTAMP_S, FitSample
 from vlsd.pipeline.windows import Window
 from vlsd.replay import Replay, summarise
 from vlsd.session import POWER_CYCLE_GAP_S, PowerCycles, Session, WindowEstimate
+from vlsd.tripfit import FitEstimate, TripFit
 
 # windows per model call: numpy's per-call cost spread over them, while the arrays of one step
 # stay in the cache (measured here: ~356 us a window one at a time, ~60 us in 16-64, more again
@@ -137,15 +138,29 @@ class _Waiting:
         return getattr(self.real, name)
 
 
+class _FitStep:
+    """The samples one frame gave the trip fit (up to `end` of the session's waiting samples):
+    taken together with the steps around them when the queue is done (`TripFit.add_samples`),
+    then the aggregator told at this step's turn (`took`: it took a second; `fitted`: the fit
+    after it)."""
+
+    __slots__ = ("end", "took", "fitted")
+
+    def __init__(self, end: int) -> None:
+        self.end = end
+        self.took = False
+        self.fitted: FitEstimate | None = None
+
+
 class _WaitingFit:
     """The trip fit while windows wait: its new loads wait in the same queue."""
 
-    def __init__(self, fit: Any, queue: list[Any]) -> None:
+    def __init__(self, fit: TripFit, queue: list[Any]) -> None:
         self.real = fit
         self.queue = queue
 
     def new_load(self) -> None:
-        self.queue.append(self.real.new_load)
+        self.queue.append(self)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.real, name)
@@ -170,12 +185,42 @@ class BulkSession(Session):
         if self.calibration is not None:
             super()._fit_step(rows)
             return
-        self._queue.append(partial(Session._fit_step, self, rows))
+        self._fit_samples.extend(rows)
+        self._queue.append(_FitStep(len(self._fit_samples)))
+
+    def _fit_ahead(self, queue: list[Any], fit: TripFit) -> None:
+        """The trip fit's waiting samples, step by step, and its new loads, in order (the fit
+        sees nothing else): each step's result kept on it for its turn in the queue."""
+        samples = self._fit_samples
+        steps: list[_FitStep] = []
+        start = 0
+
+        def run() -> None:
+            nonlocal start
+            if steps:
+                ends = [step.end - start for step in steps]
+                done = fit.add_samples(samples[start : steps[-1].end], ends)
+                for step, (took, fitted) in zip(steps, done, strict=True):
+                    step.took, step.fitted = took, fitted
+                start = steps[-1].end
+                steps.clear()
+
+        for item in queue:
+            if isinstance(item, _FitStep):
+                steps.append(item)
+            elif isinstance(item, _WaitingFit):
+                run()
+                fit.new_load()
+        run()
+        samples.clear()
 
     def _done(self) -> list[tuple[WindowEstimate, Published]]:
         """Everything waiting, in order: the windows with their masses, one model call per
-        MODEL_BATCH of them."""
+        MODEL_BATCH of them; the trip fit's samples on arrays."""
         queue = self._queue
+        fit = cast(_WaitingFit, self._fit).real
+        self._fit_ahead(queue, fit)
+        aggregator = self._aggregator
         windows = [w for w in queue if isinstance(w, Window)]
         mass = iter(masses(self.model, [self.main_inputs(w.x) for w in windows]))
         grade = self.grade_model
@@ -189,7 +234,11 @@ class BulkSession(Session):
         for item in queue:
             if isinstance(item, Window):
                 out.append(self._estimate(item, next(mass), next(grade_mass)))
-            else:
+            elif isinstance(item, _FitStep):  # Session._fit_step, the fit's part done ahead
+                if item.took:
+                    aggregator.add_fit(item.fitted, fit.publishable(item.fitted))
+                    self._fit_moved = True
+            elif not isinstance(item, _WaitingFit):  # (a new load: done ahead)
                 item()
         queue.clear()
         self._waiting = 0
@@ -209,6 +258,7 @@ class BulkSession(Session):
         windows may still wait for the model (`loading_stops` is always up to date)."""
         aggregator, fit = self._aggregator, self._fit
         self._queue, self._waiting = [], 0
+        self._fit_samples: list[FitSample] = []  # the trip fit's, waiting with the queue
         waiting = _Waiting(aggregator, self._queue)
         self._aggregator = cast(Any, waiting)
         self._fit = cast(Any, _WaitingFit(fit, self._queue))
