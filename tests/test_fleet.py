@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from support import REAL_LOGS_DIR
+from support import REAL_LOGS_DIR, TOP_GEAR_NORMALISATION, write_tiny_model
 from test_layout import imported_by_run, offenders
 
 from vlsd.cli import main
@@ -152,6 +152,33 @@ def test_the_daemons_configuration_reaches_every_log(
     nothing = rows["speed from 0x31"]
     assert nothing["status"] == "ok" and nothing["mass_kg"] is None
     assert "stale:speed_mps 100 %" in nothing["reason"]
+
+
+def test_the_daemons_model_and_grade_model_reach_every_log(
+    fleet: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--config's model is the one every log is read with (as `vlsd replay --config`), and
+    --model goes over it; a grade model the file names that is not there stops the batch."""
+    log = fleet / "drive.log.gz"
+    tiny = write_tiny_model(tmp_path / "tiny.npz", normalisation=TOP_GEAR_NORMALISATION)
+    config = tmp_path / "vlsd.yaml"
+    config.write_text(f"model: {tiny}\n")
+    masses = {}
+    for name, extra in {"config": [], "flag": ["--model", "N4"]}.items():
+        out = tmp_path / f"{name}.parquet"
+        assert fleet_replay(str(log), "-o", str(out), "--config", str(config), *extra) == 0
+        (row,) = table(out)
+        masses[name] = row["mass_kg"]
+    capsys.readouterr()
+    assert main(["replay", str(log), "--json", *RULE, "--model", str(tiny)]) == 0
+    tiny_mass = json.loads(capsys.readouterr().out.splitlines()[-1])["mass_kg"]
+    assert tiny_mass is not None
+    assert masses["config"] == tiny_mass != masses["flag"] == replay_final_mass(log, capsys)
+    config.write_text(f"grade_model: {tmp_path / 'absent.npz'}\n")
+    out = tmp_path / "absent.parquet"
+    assert fleet_replay(str(log), "-o", str(out), "--config", str(config)) == 65
+    err = capsys.readouterr().err
+    assert "absent.npz" in err and len(err.strip().splitlines()) == 1
 
 
 def test_bad_logs_are_failed_rows_and_the_batch_resumes(fleet: Path, tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ import can
 import pytest
 from support import REAL_LOGS_DIR, TOP_GEAR_NORMALISATION, write_tiny_model
 
+from vlsd.calibration import Calibration, save_calibration
 from vlsd.cli import main
 from vlsd.model import load_model, save_model
 from vlsd.pipeline import PipelineConfig
@@ -211,6 +212,41 @@ def test_the_daemons_aggregation_section_applies_and_flags_go_over_it(
     config.write_text("aggregation:\n  activation:\n    max_grade_pct: 0.5\n")
     code, _, err = replay(capsys, log, "--config", str(config), "--max-grade-pct", "-1")
     assert code == 64 and "max_grade_pct" in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_daemons_model_profile_and_grade_model_apply_and_flags_go_over_them(
+    files: dict[str, Path], capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """`--config` names the model the daemon would load (and its grade model, its truck
+    profile, its calibration): the log is replayed with them, each flag over the file's."""
+    log, tiny = str(files["log"]), str(files["model"])
+
+    def masses(*args: str) -> list[float]:
+        code, out, err = replay(capsys, log, "--json", *args)
+        assert code == 0, err
+        return [w["window_mass_kg"] for w in json_lines(out)[:-1]]
+
+    config = tmp_path / "vlsd.yaml"
+    config.write_text(f"model: {tiny}\n")
+    shipped, explicit = masses(), masses("--model", tiny)
+    assert explicit != shipped
+    assert masses("--config", str(config)) == explicit  # the config's model
+    assert masses("--config", str(config), "--model", "N4") == shipped  # the flag over it
+    # the grade model and the calibration named in the file are the ones read
+    cal = tmp_path / "truck.cal.yaml"  # fitted for another N4: refused when applied
+    save_calibration(cal, Calibration(torque_gain=0.95, model={"name": "N4.npz", "digest": "0"}))
+    for text, named in (
+        (f"grade_model: {tmp_path / 'absent.npz'}\n", "absent.npz"),
+        (f"truck:\n  calibration: {cal}\n", "expected a calibration fitted for model N4.npz"),
+    ):
+        config.write_text(text)
+        code, _, err = replay(capsys, log, "--config", str(config))
+        assert code == 65 and named in err and len(err.strip().splitlines()) == 1, err
+    # the truck profile: its own shipped model
+    config.write_text("truck:\n  profile: class5-tractor\n")
+    tractor = masses("--truck", "class5-tractor")
+    assert tractor != shipped and masses("--config", str(config)) == tractor
+    assert masses("--config", str(config), "--truck", "class2-rigid") == shipped
 
 
 def test_default_model_missing_says_what_to_do(

@@ -11,6 +11,7 @@ import logging
 import os
 import sys
 import traceback
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from vlsd import __version__
@@ -92,13 +93,15 @@ def add_command(
     return parser
 
 
-def add_truck_option(parser: argparse.ArgumentParser) -> None:
-    """`--truck PROFILE`: a shipped truck profile's name or a profile file (docs/trucks.md)."""
+def add_truck_option(parser: argparse.ArgumentParser, from_config: bool = False) -> None:
+    """`--truck PROFILE`: a shipped truck profile's name or a profile file (docs/trucks.md).
+    `from_config`: by default the --config file's truck.profile (None until `log_config`)."""
+    default = "--config's truck.profile, else class2-rigid" if from_config else "class2-rigid"
     parser.add_argument(
         "--truck",
         metavar="PROFILE",
-        default="class2-rigid",
-        help="truck profile: class2-rigid (default), class5-tractor, or a profile file",
+        default=None if from_config else "class2-rigid",
+        help=f"truck profile: class2-rigid, class5-tractor, or a profile file (default: {default})",
     )
 
 
@@ -120,27 +123,49 @@ def chosen_model(given: str | None, truck: str = "class2-rigid") -> str:
     return str(path)
 
 
+@dataclass(frozen=True)
+class LogConfig:
+    """What a log is replayed with: the daemon's configuration file's (`--config`), the
+    command's flags over it (`log_config`)."""
+
+    settings: dict[str, Any]  # the truck section's pipeline settings (TruckConfig.log_settings)
+    aggregate: AggregateConfig
+    truck: str  # the truck profile
+    model: str | None  # a file or a shipped model's name; None: the profile's shipped model
+    grade_model: str | None
+    calibration: str | None  # the truck's correction (a file)
+
+
 def log_config(
-    config_file: str | None, published_from: str | None = None
-) -> tuple[dict[str, Any], AggregateConfig]:
+    config_file: str | None,
+    published_from: str | None = None,
+    *,
+    truck: str | None = None,
+    model: str | None = None,
+    grade_model: str | None = None,
+    calibration: str | None = None,
+) -> LogConfig:
     """What replaying a log takes from the daemon's configuration file (`--config`): the truck
-    section's pipeline settings (`TruckConfig.log_settings`: sources, gearbox, driveline,
-    reference torque) and the aggregation section (an `AggregateConfig`), `published_from`
-    over it where given; without a file, no settings and the defaults."""
+    section's pipeline settings (sources, gearbox, driveline, reference torque), profile and
+    calibration, the model and grade model, and the aggregation section; each argument given
+    (not None) over the file's. Without a file, the defaults."""
     from dataclasses import replace
 
-    from vlsd.aggregate import AggregateConfig
-    from vlsd.config import load_config
+    from vlsd.config import DaemonConfig, load_config
 
-    settings: dict[str, Any] = {}
-    aggregate = AggregateConfig()
-    if config_file is not None:
-        daemon = load_config(config_file)
-        settings = daemon.truck.log_settings()
-        aggregate = daemon.aggregate_config()
+    daemon = DaemonConfig() if config_file is None else load_config(config_file)
+    settings = daemon.truck.log_settings() if config_file is not None else {}
+    aggregate = daemon.aggregate_config()
     if published_from is not None:
         aggregate = replace(aggregate, published_from=published_from)
-    return settings, aggregate
+    return LogConfig(
+        settings,
+        aggregate,
+        daemon.truck.profile if truck is None else truck,
+        daemon.model if model is None else model,
+        daemon.grade_model if grade_model is None else grade_model,
+        daemon.truck.calibration if calibration is None else calibration,
+    )
 
 
 def chosen_command(argv: list[str]) -> str:

@@ -56,7 +56,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
         help="maximum laden mass where --masses gives none (default: the --truck profile's)",
     )
     r.add_argument("--plots", metavar="DIR", help="a PNG per truck (mass per trip over time)")
-    r.add_argument("--model", help="model file (default: the one vlsd ships for --truck)")
+    r.add_argument(
+        "--model",
+        help="model file (default: --config's model, else the one vlsd ships for --truck)",
+    )
     r.add_argument(
         "--grade-model",
         metavar="MODEL",
@@ -79,10 +82,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--config",
         metavar="FILE",
-        help="the daemon's configuration, as vlsd replay --config: its truck section's sources, "
-        "gearbox, driveline and reference torque, and its aggregation section, for every log",
+        help="the daemon's configuration, as vlsd replay --config: its model and grade_model, "
+        "its truck section's profile, sources, gearbox, driveline and reference torque, and its "
+        "aggregation section, for every log (not its truck.calibration: one truck's "
+        "correction); each flag goes over what it names",
     )
-    add_truck_option(r)
+    add_truck_option(r, from_config=True)
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.set_defaults(func=_do_replay)
 
@@ -111,26 +116,29 @@ def _job(
     from vlsd.fleet.trips import FleetJob
     from vlsd.model.file import read_metadata
     from vlsd.pipeline.config import PipelineConfig
-    from vlsd.truck.profile import DEFAULT_PROFILE, check_model_profile, load_profile
+    from vlsd.truck.profile import check_model_profile, load_profile
 
-    path = chosen_model(model, truck or DEFAULT_PROFILE)
-    profile = load_profile(truck or DEFAULT_PROFILE)
+    chosen = log_config(
+        config_file, published_from, truck=truck, model=model, grade_model=grade_model
+    )
+    path = chosen_model(chosen.model, chosen.truck)
+    profile = load_profile(chosen.truck)
     metadata = read_metadata(path)
     check_model_profile(metadata, profile, f"model {path}")
-    settings, aggregate = log_config(config_file, published_from)
+    settings = {"reference_torque_nm": None, **chosen.settings}
     try:
-        config = PipelineConfig.for_model(metadata, **{"reference_torque_nm": None, **settings})
+        config = PipelineConfig.for_model(metadata, **settings)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     grade_path = None
-    if grade_model is not None:  # the pair's own check, as each task's session makes it
+    if chosen.grade_model is not None:  # the pair's own check, as each task's session makes it
         from vlsd.model import load_model
         from vlsd.session import paired_config
 
-        grade_path = str(models.resolve(grade_model))
+        grade_path = str(models.resolve(chosen.grade_model))
         grade = models.load_grade_model(grade_path, profile)
         paired_config(load_model(str(path)), grade, config)
-    return FleetJob(path, config, aggregate, profile.params, grade_path)
+    return FleetJob(path, config, chosen.aggregate, profile.params, grade_path)
 
 
 def _task(reader: str) -> Any:

@@ -48,17 +48,23 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("file", help="the log (format by suffix; .log/.txt by content)")
     p.add_argument(
-        "--model", help=f"model file (default: the one vlsd ships for --truck; {models.DEFAULT})"
+        "--model",
+        help=f"model file (default: --config's model, else the one vlsd ships for --truck; "
+        f"{models.DEFAULT})",
     )
     p.add_argument(
         "--grade-model",
         metavar="MODEL",
         help=f"a model that reads the grade ({models.GRADE}, or a file) for the windows the "
-        "model refuses on grades; it takes them once the accelerometer's offset is known (5 km)",
+        "model refuses on grades; it takes them once the accelerometer's offset is known (5 km; "
+        "default: --config's grade_model, else none)",
     )
-    add_truck_option(p)
+    add_truck_option(p, from_config=True)
     p.add_argument(
-        "--calibration", metavar="FILE", help="the truck's correction (vlsd calibrate -o FILE)"
+        "--calibration",
+        metavar="FILE",
+        help="the truck's correction (vlsd calibrate -o FILE; default: --config's "
+        "truck.calibration)",
     )
     p.add_argument("--json", action="store_true", help="one JSON object per line")
     p.add_argument("--plot", metavar="FILE.png", help="plot the estimate (and the truth, if any)")
@@ -84,9 +90,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--config",
         metavar="FILE",
-        help="the daemon's configuration: its truck section's sources, gearbox, driveline and "
-        "reference torque apply, and its aggregation section (activation, trip fit, what is "
-        "published); the flags below go over them",
+        help="the daemon's configuration: its model and grade_model, its truck section's "
+        "profile, calibration, sources, gearbox, driveline and reference torque, and its "
+        "aggregation section (activation, trip fit, what is published); each flag goes over "
+        "what it names",
     )
     p.add_argument(
         "--source",
@@ -177,26 +184,33 @@ def _do_replay(args: argparse.Namespace) -> int:
     if fmt == ".mf4":
         require_extra("asammdf", f"log {args.file}: reading MF4")
     with ExitStack() as stack:
-        model_path = chosen_model(args.model, args.truck)
+        chosen = log_config(
+            args.config,
+            args.published_from,
+            truck=args.truck,
+            model=args.model,
+            grade_model=args.grade_model,
+            calibration=args.calibration,
+        )
+        model_path = chosen_model(chosen.model, chosen.truck)
         overrides: dict[str, Any] = {"reference_torque_nm": args.reference_torque_nm}
         if args.accel_source is not None:
             overrides["accel_source"] = args.accel_source
-        settings, aggregate = log_config(args.config, args.published_from)
-        overrides.update(_truck_settings(args, settings))
+        overrides.update(_truck_settings(args, chosen.settings))
         metadata = read_metadata(model_path)
-        profile = load_profile(args.truck)
+        profile = load_profile(chosen.truck)
         check_model_profile(metadata, profile, f"model {model_path}")
         calibration = None
-        if args.calibration is not None:
-            calibration = calibration_for(args.calibration, model_path, profile)
+        if chosen.calibration is not None:
+            calibration = calibration_for(chosen.calibration, model_path, profile)
         try:
             config = PipelineConfig.for_model(metadata, **overrides)
         except ValueError as exc:
             raise UsageError(str(exc)) from None
-        aggregate = _aggregate(args, aggregate)
+        aggregate = _aggregate(args, chosen.aggregate)
         grade_model = None
-        if args.grade_model is not None:
-            grade_model = models.load_grade_model(args.grade_model, profile)
+        if chosen.grade_model is not None:
+            grade_model = models.load_grade_model(chosen.grade_model, profile)
         session = Session.from_path(
             model_path,
             config,
