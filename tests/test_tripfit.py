@@ -483,18 +483,26 @@ def _troubled_samples(seed: int) -> list[tuple[float, tuple[float, ...], bool]]:
     ]
 
 
-@pytest.mark.parametrize("centred", [False, True])
-@pytest.mark.parametrize("seed", [3, 4])
-def test_samples_on_arrays_equal_one_at_a_time(centred: bool, seed: int) -> None:
+@pytest.mark.parametrize(
+    ("centred", "seed", "calibrated"),
+    [(False, 3, False), (True, 3, False), (False, 4, False), (True, 4, False), (True, 5, True)],
+)
+def test_samples_on_arrays_equal_one_at_a_time(centred: bool, seed: int, calibrated: bool) -> None:
     """`add_samples` (the bulk path's, a batch of steps on arrays) gives what a session's
     sample-by-sample steps give: per step whether it took a second and the estimate after it,
-    across batches that end anywhere (mid-second, mid-run) and new loads between them."""
+    across batches that end anywhere (mid-second, mid-run) and new loads between them (with a
+    calibration, one sample at a time)."""
+    from vlsd.calibration import Calibration
+
     samples = _troubled_samples(seed)
     rng = np.random.default_rng(seed + 100)
     sizes = rng.choice([0, 1, 1, 1, 1, 2, 3], size=len(samples))  # samples per step
     ends = np.cumsum(sizes)
     ends = ends[ends <= len(samples)].tolist()
-    one, batched = (TripFit(config=CARRY, sensed_period_mean=centred) for _ in range(2))
+    calibration = Calibration(torque_gain=0.97, fit_gain=1.01) if calibrated else None
+    one, batched = (
+        TripFit(config=CARRY, sensed_period_mean=centred, calibration=calibration) for _ in range(2)
+    )
     want, got = [], []
     start, step = 0, 0
     carried = False  # an estimate with more seconds than its load's own

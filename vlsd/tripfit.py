@@ -328,13 +328,12 @@ def _inverse(m: list[float], k: int) -> list[float] | None:
     return inv.ravel().tolist()
 
 
-def _means(values: np.ndarray, n: int | None = None) -> np.ndarray:
-    """Each row's mean (rows x n), its values added first to last as `sum` adds a list."""
-    n = values.shape[1] if n is None else n
+def _means(values: np.ndarray) -> np.ndarray:
+    """Each row's mean, its values added first to last as `sum` adds a list."""
     total = values[:, 0].copy()
-    for j in range(1, n):
+    for j in range(1, values.shape[1]):
         total += values[:, j]
-    return total / n
+    return total / values.shape[1]
 
 
 class TripFit:
@@ -405,7 +404,6 @@ class TripFit:
         self._last_t: float | None = None
         # (sensed_period_mean) the sample waiting for the next: time, row, gated
         self._waiting: tuple[float, tuple[float, ...], bool] | None = None
-        self._snapshots: Callable[[int], _LoadSums] | None = None  # (add_samples) sums so far
 
     @property
     def seconds(self) -> int:
@@ -465,8 +463,8 @@ class TripFit:
         the last len(samples)). Per step: whether it took a second, and `estimate()` after it.
         The same arithmetic in the same order as one sample at a time (tests/test_tripfit.py);
         with a calibration, one at a time."""
+        out: list[tuple[bool, FitEstimate | None]] = []
         if self.calibration is not None or not samples:
-            out = []
             start = 0
             for end in ends:
                 seconds = self.seconds
@@ -484,18 +482,18 @@ class TripFit:
             t, rows, gated, at = self._period_means(t, rows, gated)
         observed = self._blocks(t, rows, gated)
         if observed is None:
-            counted_at = np.empty(0, np.int64)
-        else:
-            counted_at = at[self._observe_many(*observed)]
-        steps = np.searchsorted(np.asarray(ends), counted_at, side="right")
+            return [(False, None)] * len(ends)
+        counted, sums_after = self._observe_many(*observed)
+        steps = np.searchsorted(np.asarray(ends), at[counted], side="right")
         last_of: dict[int, int] = {}  # step -> its last second (among this call's)
         for k, step in enumerate(steps.tolist()):
             last_of[step] = k
-        out = []
         for step in range(len(ends)):
             last = last_of.get(step)
-            out.append((False, None) if last is None else (True, self._estimate_at(last)))
-        self._snapshots = None
+            if last is None:
+                out.append((False, None))
+            else:
+                out.append((True, self._estimate_of(self._fitted_sums(sums_after(last))[0])))
         return out
 
     def _period_means(
@@ -567,11 +565,10 @@ class TripFit:
 
     def _observe_many(
         self, seconds: np.ndarray, settled: np.ndarray, ends: np.ndarray
-    ) -> np.ndarray:
-        """`_observe` on arrays, for whole seconds (seconds x samples x columns): the sums and
-        the grade as it leaves them, the sums after each second counted kept for
-        `_estimate_at`; the samples (`ends`) that end the seconds counted."""
-        per = len(seconds[0]) if len(seconds) else self._per_block
+    ) -> tuple[np.ndarray, Callable[[int], _LoadSums]]:
+        """`_observe` on arrays, for whole seconds (seconds x samples x columns), the sums and
+        the grade left as it leaves them: the samples (of `ends`) that end the seconds counted,
+        and a call that gives this load's sums after the k-th of them."""
         columns = seconds.transpose(2, 0, 1)  # column x second x sample
         speed, rpm = _means(columns[_SPEED]), _means(columns[_RPM])
         wheel = _means(columns[len(FEATURES)])
@@ -589,7 +586,7 @@ class TripFit:
             force = k.net_force_n(
                 columns[_SPEED][mine], columns[_RPM][mine], columns[_TORQUE][mine]
             )
-            y[mine] = _means(force, per) - k.m_rot * wheel[mine]
+            y[mine] = _means(force) - k.m_rot * wheel[mine]
         counted = np.flatnonzero(np.isfinite(wheel) & np.isfinite(y))
         wheel, sensed, y, speed = wheel[counted], sensed[counted], y[counted], speed[counted]
         settled = settled[counted]
@@ -606,7 +603,7 @@ class TripFit:
         before = np.concatenate(([carried], grade))[:-1]
         if len(read):
             self._grade = float(grade[-1])
-        both = np.isfinite(before)  # the grade is finite where the second read it
+        both = np.isfinite(before)  # after a second that read it (not the load's first)
         instruments = (wheel[read], wheel[read][both] + before[both])
         kept = (read, read[both])
         no_term, term = sums.accelerometer[0], sums.accelerometer[1]
@@ -621,13 +618,16 @@ class TripFit:
                     np.stack([instrument, v, ones], 1), np.stack([s, v, ones], 1), y[rows]
                 )
             )
-        taken = [np.cumsum(settled)] + [
-            np.cumsum(np.isin(np.arange(len(counted)), rows)) for rows in kept for _ in (0, 1)
-        ]
+        # per second counted, how many rows each fit had taken by then (wheel, then each
+        # instrument's fits without and with the speed term)
+        taken = [np.cumsum(settled)]
+        for rows in kept:
+            mask = np.zeros(len(counted), dtype=bool)
+            mask[rows] = True
+            taken += [np.cumsum(mask)] * 2
         counts = [c.tolist() for c in taken]
 
-        def snapshot(k: int) -> _LoadSums:
-            """This load's sums after the k-th second counted."""
+        def sums_after(k: int) -> _LoadSums:
             at = [c[k] for c in counts]
             pairs = {
                 0: (fits[0](at[1]), fits[2](at[3])),
@@ -635,13 +635,7 @@ class TripFit:
             }
             return _LoadSums(wheel_fit(at[0]), pairs, seconds_before + k + 1)
 
-        self._snapshots = snapshot
-        return ends[counted]
-
-    def _estimate_at(self, k: int) -> FitEstimate | None:
-        """`estimate()` as it stood after the k-th second `add_samples` counted."""
-        assert self._snapshots is not None
-        return self._estimate_of(self._fitted_sums(self._snapshots(k))[0])
+        return ends[counted], sums_after
 
     def _observe(self, rows: np.ndarray, aux: np.ndarray, settled: bool) -> None:
         """One second's samples: the force per sample (the driveline model is not linear in
