@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -43,10 +44,20 @@ from vlsd.evaluate import ROAD_SEED_OFFSET, TEST_WINDOWS, Condition, _window_pip
 from vlsd.model import LstmModel, load_model
 from vlsd.models import shipped
 from vlsd.pipeline import PipelineConfig
+from vlsd.pipeline.config import FEATURES
+from vlsd.rls import DrivelineModel
 from vlsd.sim.scenario import CycleRun
+from vlsd.truck import REFERENCE_TRUCK
 
-VARIANTS = ("base", "window", "trip", "raw", "smooth1", "smooth3")
-ACCEL_COLUMN = 1  # FEATURES: speed, accel, engine speed, torque, pedal
+ACCEL_VARIANTS = ("base", "window", "trip", "raw", "smooth1", "smooth3")
+# the grade taken off the torque input instead (`torque_corrected`): the grade from the speed's
+# centred slope, less the pipeline's offset estimate (AccelOffset) or the true offset; and from
+# the wheel slope less the pipeline's estimate
+TORQUE_VARIANTS = ("torque", "torque_true", "torque_wheel")
+VARIANTS = ACCEL_VARIANTS + TORQUE_VARIANTS
+SPEED_COLUMN, ACCEL_COLUMN, RPM_COLUMN, TORQUE_COLUMN = 0, 1, 2, 3  # FEATURES' order
+SLOPE_HALF_SPAN = 5  # samples either side of the speed's centred slope
+FIXED_POINT_PASSES = 6
 
 
 def centred_mean(values: np.ndarray, width: int) -> np.ndarray:
@@ -80,9 +91,41 @@ def variants(
     return out
 
 
+def speed_slope(speed: np.ndarray, dt: float) -> np.ndarray:
+    """The speed's slope centred on each sample (SLOPE_HALF_SPAN samples either side, fewer at
+    the window's ends): no lag, unlike the pipeline's wheel slope (half a second behind)."""
+    n = len(speed)
+    k = np.arange(n)
+    lo, hi = np.maximum(k - SLOPE_HALF_SPAN, 0), np.minimum(k + SLOPE_HALF_SPAN, n - 1)
+    return np.asarray((speed[hi] - speed[lo]) / ((hi - lo) * dt))
+
+
+def torque_corrected(
+    model: LstmModel, x: np.ndarray, grade_mps2: np.ndarray, driveline: DrivelineModel
+) -> float:
+    """The network's mass with the grade's share of the wheel force, m g sin(theta) per sample,
+    taken off the torque input (through the top gear's driveline, its slope dF/dT at each
+    sample's torque), so the window reads as on a flat road with the same acceleration; m is
+    the network's own: each pass's mass sets the next pass's correction (on a 1.5 % grade a
+    pass shrinks the error by about g sin(theta) / (a + g c_r), a third)."""
+    speed, rpm, torque = x[:, SPEED_COLUMN], x[:, RPM_COLUMN], x[:, TORQUE_COLUMN]
+    slope = driveline.net_force_n(speed, rpm, torque + 1.0) - driveline.net_force_n(
+        speed, rpm, torque
+    )
+    mass = model.predict_one(x)
+    for _ in range(FIXED_POINT_PASSES):
+        features = x.copy()
+        features[:, TORQUE_COLUMN] = torque - mass * grade_mps2 / slope
+        mass = model.predict_one(features)
+    return mass
+
+
 def cycle(model: LstmModel, mass_kg: float, seed: int, condition: str) -> dict[str, Any]:
     """T1-T3 of one test cycle: the network's error % per variant and window."""
-    config = PipelineConfig.for_model(model.metadata)
+    # with the grade input, so each window carries the pipeline's offset estimate
+    # (vlsd.pipeline.grade.AccelOffset: NaN until 5 km are driven); the network reads its
+    # first five columns
+    config = replace(PipelineConfig.for_model(model.metadata), grade_input=True)
     road_seed = seed + ROAD_SEED_OFFSET
     road, wind = Condition(condition).specs(road_seed)
     spec = road_and_wind_spec(mass_kg, seed, road, wind, road_seed)
@@ -91,21 +134,31 @@ def cycle(model: LstmModel, mass_kg: float, seed: int, condition: str) -> dict[s
     rate = config.sample_rate_hz
     wanted = {round(w.start_s * rate): w.name for w in TEST_WINDOWS[:3]}
     differences: list[float] = []  # each gated sample's accelerometer - wheel slope, in order
-    found: dict[str, tuple[np.ndarray, np.ndarray, int]] = {}
+    found: dict[str, tuple[np.ndarray, np.ndarray, int, float]] = {}
     for t_s, can_id, data in run.frames():
         for w in pipeline.feed(t_s, can_id, data):
             if w.aux is not None and math.isfinite(d := float(w.aux[-1, 1] - w.aux[-1, 0])):
                 differences.append(d)
             k = round((w.t_start_s - spec.start_s) * rate)
             if k in wanted and w.aux is not None:
-                found[wanted[k]] = (w.x.copy(), w.aux.copy(), len(differences))
+                x = w.x[:, : len(FEATURES)].copy()
+                found[wanted[k]] = (x, w.aux.copy(), len(differences), w.offset_mps2)
     errors: dict[str, dict[str, float]] = {}
-    for name, (x, aux, n) in found.items():
+    driveline = DrivelineModel.of(REFERENCE_TRUCK, REFERENCE_TRUCK.top_gear)
+    for name, (x, aux, n, estimated_offset) in found.items():
         trip_offset = float(np.mean(differences[:n])) if n else 0.0
         feats = variants(x, aux, run.ecus.accel_bias, trip_offset)
-        errors[name] = {
-            v: round(100.0 * (model.predict_one(f) / mass_kg - 1.0), 2) for v, f in feats.items()
+        found_kg = {v: model.predict_one(f) for v, f in feats.items()}
+        sensed = aux[:, 1]
+        centred = sensed - speed_slope(x[:, SPEED_COLUMN], 1.0 / rate)
+        grades = {
+            "torque": centred - estimated_offset,
+            "torque_true": centred - run.ecus.accel_bias,
+            "torque_wheel": sensed - aux[:, 0] - estimated_offset,
         }
+        for v, grade in grades.items():
+            found_kg[v] = torque_corrected(model, x, grade, driveline)
+        errors[name] = {v: round(100.0 * (m / mass_kg - 1.0), 2) for v, m in found_kg.items()}
     return {
         "mass_kg": mass_kg,
         "condition": condition,
@@ -137,11 +190,13 @@ def main() -> None:
     print("worst |error| % over T1-T3 and masses:")
     for condition in args.conditions.split(","):
         these = [r for r in rows if r["condition"] == condition]
-        worst = {
-            v: max((abs(e[v]) for r in these for e in r["errors"].values()), default=math.nan)
-            for v in VARIANTS
-        }
-        print(f"  {condition}: " + ", ".join(f"{v} {w:.2f}" for v, w in worst.items()))
+        cells = []
+        for v in VARIANTS:
+            found = [e[v] for r in these for e in r["errors"].values()]
+            worst = max((abs(e) for e in found if math.isfinite(e)), default=math.nan)
+            missing = sum(not math.isfinite(e) for e in found)
+            cells.append(f"{v} {worst:.2f}" + (f" (none at {missing})" if missing else ""))
+        print(f"  {condition}: " + ", ".join(cells))
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"model": args.model, "seed": args.seed, "rows": rows}, indent=2))

@@ -7,7 +7,8 @@ happens, and counts the others as if it had seen them.
 The model runs on many windows at once (`LstmModel.predict` on MODEL_BATCH windows, about 5
 times cheaper per window than one call each): the windows wait, and so does all the session
 does to its aggregator and trip fit meanwhile (observations, new estimates, resets), in order;
-then the masses are worked out together and everything waiting is done in its order, so the
+then the masses are worked out together, the trip fit's samples and new loads taken in their
+order on arrays (`TripFit.add_samples`), and everything waiting is done in its order, so the
 aggregator sees what it would have seen. What cannot wait is known without it: the loading
 stops, from a twin aggregator that sees only the observations (they depend on nothing else).
 The masses differ from one window's call by rounding alone (about 1e-12 kg).
@@ -153,7 +154,8 @@ class _FitStep:
 
 
 class _WaitingFit:
-    """The trip fit while windows wait: its new loads wait in the same queue."""
+    """The trip fit while windows wait: its new loads wait in the same queue (this wrapper
+    marks each)."""
 
     def __init__(self, fit: TripFit, queue: list[Any]) -> None:
         self.real = fit
