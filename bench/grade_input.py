@@ -1,4 +1,5 @@
-"""Does a flat-road network read hills right when its acceleration input carries the grade?
+"""Does a flat-road network read hills right when its acceleration input carries the grade,
+or when the grade's force is taken off its torque input?
 
     .venv/bin/python bench/grade_input.py --seed 5 --masses 7200,9000,10600 \
         --conditions flat,hills1.5,hills3 [--model vlsd/models/N4.npz] [--json out/grade.json]
@@ -26,6 +27,23 @@ base flat 1.17, hills +-1.5 % 51.33, +-3 % 52.96; window 4.25 / 5.37 / 22.46; sm
 the 2 % of the issue: the flat-trained network does not take a grade-carrying input as it takes
 the wheel slope (the slope lags the accelerometer by half a second, which a window's mean turns
 into a false grade when the acceleration changes, and the accelerometer's noise enters).
+
+The torque input instead (`torque_corrected`: the grade's force m g sin(theta) taken off each
+sample's torque, m the network's own by a fixed point), the grade per sample the accelerometer
+less the speed's centred slope (no lag) less:
+
+- `torque`: the pipeline's own offset estimate (vlsd.pipeline.grade.AccelOffset, what a truck
+  has after 5 km);
+- `torque_true`: the simulator's offset (an upper bound);
+- `torque_wheel`: the pipeline's estimate, the grade from the lagging wheel slope instead.
+
+Measured on 2026-12-21, worst |error| % over T1-T3 and masses, flat / hills +-1.5 % / +-3 %:
+seed 5 (3 masses as above): base 1.17 / 51.33 / 52.96, torque 1.55 / 2.59 / 26.06,
+torque_true 1.48 / 2.98 / 26.09, torque_wheel 2.85 / 2.74 / 19.26; held out, seed 31 at 6,900,
+7,700, 8,500, 9,300, 10,100 and 10,700 kg: base 2.01 / 38.42 / 51.67, torque 1.40 / 4.42 /
+31.39, torque_true 1.38 / 3.15 / 25.93. The best input correction on +-1.5 % hills, not the
+issue's 2 %; on +-3 % the corrected torque leaves pulls at full pedal with little torque, which
+the flat-trained network never saw (-26 % at 9 t). Not adopted.
 """
 
 from __future__ import annotations
