@@ -17,7 +17,9 @@ Electronics capture when it is there), each also written by python-can's BLF and
   (`read_frames`), decoding and working out the signals (`BulkPipeline.prepare`, timed apart on
   a fresh pipeline), the rest (the session at the events: gate, windows, model, aggregator);
 - model: the network's share of each (stream: its windows times one `predict_one`; bulk: the
-  windows in `vlsd.bulk.replay.masses`' batches), and both paths without it.
+  windows in `vlsd.bulk.replay.masses`' batches), and both paths without it;
+- the trip fit alone on the log's samples, one at a time (the streaming session's) and on arrays
+  (`TripFit.add_samples`, the bulk session's), the same estimates (checked).
 
 Each bulk run's windows and summary are checked equal to the streaming run's (masses within the
 batched model's rounding, `vlsd.bulk.replay.difference`). The load average
@@ -49,11 +51,13 @@ from vlsd.logs import read_log
 from vlsd.model import load_model
 from vlsd.model.file import read_metadata
 from vlsd.pipeline.config import PipelineConfig
+from vlsd.pipeline.core import FitSample, Pipeline
 from vlsd.replay import Replay, run_replay
 from vlsd.session import Session
 from vlsd.sim.drivers import Manoeuvre
 from vlsd.sim.output import write_log
 from vlsd.sim.scenario import ManoeuvreRun, RunSpec
+from vlsd.tripfit import TripFit
 
 REAL_DEFAULT = (
     Path(__file__).resolve().parents[2] / "shared/real-logs/css-j1939-stationary-401s.log"
@@ -108,6 +112,63 @@ def vlsd_reader(path: Path) -> int:
     return sum(1 for _ in read_log(path))
 
 
+FIT_STEPS_PER_BATCH = 640  # about what the bulk session hands the fit at once (64 windows)
+
+
+def fit_steps(path: Path, config: PipelineConfig) -> list[list[FitSample]]:
+    """The trip fit's samples of the log, as the streaming pipeline hands them over frame by
+    frame (one step per frame that gave any)."""
+    pipeline = Pipeline(config)
+    rows = pipeline.keep_fit_samples()
+    steps = []
+    for msg in read_log(path):
+        if msg.is_extended_id and not msg.is_error_frame:
+            pipeline.feed(msg.timestamp, msg.arbitration_id, bytes(msg.data))
+        if rows:
+            steps.append(rows[:])
+            rows.clear()
+    return steps
+
+
+def fit_paths(path: Path, config: PipelineConfig, repeat: int) -> dict[str, float]:
+    """CPU seconds of the trip fit alone on the log's samples: one sample at a time with an
+    estimate after each step that took a second (the streaming session), and on arrays in
+    batches of FIT_STEPS_PER_BATCH steps (`TripFit.add_samples`, the bulk session's); the same
+    estimates (checked)."""
+    steps = fit_steps(path, config)
+
+    def fresh() -> TripFit:
+        dt = 1.0 / config.sample_rate_hz
+        mean = config.accel_from_wheel
+        return TripFit(gears=config.gated_gears, dt_s=dt, sensed_period_mean=mean)
+
+    def one_at_a_time() -> list[Any]:
+        fit, out = fresh(), []
+        for step in steps:
+            seconds = fit.seconds
+            for sample in step:
+                fit.add_sample(*sample)
+            if fit.seconds != seconds:
+                out.append(fit.estimate())
+        return out
+
+    def on_arrays() -> list[Any]:
+        fit, out = fresh(), []
+        for k in range(0, len(steps), FIT_STEPS_PER_BATCH):
+            batch = steps[k : k + FIT_STEPS_PER_BATCH]
+            ends = np.cumsum([len(step) for step in batch]).tolist()
+            done = fit.add_samples([s for step in batch for s in step], ends)
+            out += [fitted for took, fitted in done if took]
+        return out
+
+    cpu_s: dict[str, float] = {}
+    cpu_s["fit_one_at_a_time"], want = cpu(one_at_a_time, repeat)
+    cpu_s["fit_on_arrays"], got = cpu(on_arrays, repeat)
+    differ = difference(got, want)
+    assert differ is None, f"the fit on arrays != one at a time: {differ}"
+    return cpu_s
+
+
 def measure(path: Path, config: PipelineConfig, repeat: int) -> dict[str, Any]:
     shipped = models.shipped()
 
@@ -132,6 +193,7 @@ def measure(path: Path, config: PipelineConfig, repeat: int) -> dict[str, Any]:
     cpu_s["bulk_read"], _ = cpu(lambda: read_frames(path, Counter()), repeat)
     cpu_s["bulk_prepare"], _ = cpu(prepare, repeat)
     cpu_s["bulk_rest"] = max(cpu_s["bulk"] - cpu_s["bulk_read"] - cpu_s["bulk_prepare"], 0.0)
+    cpu_s.update(fit_paths(path, config, repeat))
     # the network's share: its windows, one call each (stream) or in batches (bulk)
     model = load_model(str(shipped))
     window = np.zeros((model.window_len, model.n_features))
@@ -145,7 +207,7 @@ def measure(path: Path, config: PipelineConfig, repeat: int) -> dict[str, Any]:
     assert differ is None, f"bulk != stream: {differ}"
     row["cpu_s"] = {k: round(v, 4) for k, v in cpu_s.items()}
     row["frames_per_cpu_s"] = {k: round(n / v) if v > 0 else None for k, v in cpu_s.items()}
-    for share in ("model_stream", "model_bulk"):
+    for share in ("model_stream", "model_bulk", "fit_one_at_a_time", "fit_on_arrays"):
         row["frames_per_cpu_s"][share] = None  # not a path: a share of one
     row["windows"] = len(want.windows)
     row["mass_kg"] = want.summary["mass_kg"] if want.summary else None
@@ -187,7 +249,9 @@ def main() -> None:
                     f"stream; bulk stages: read "
                     f"{rate['bulk_read']:,}, prepare {rate['bulk_prepare']:,}, rest "
                     f"{rate['bulk_rest']:,}; without the model's {row['windows']} windows: stream "
-                    f"{rate['stream_without_model']:,}, bulk {rate['bulk_without_model']:,})",
+                    f"{rate['stream_without_model']:,}, bulk {rate['bulk_without_model']:,}; "
+                    f"the trip fit alone: {row['cpu_s']['fit_one_at_a_time']:.3f} s one sample "
+                    f"at a time, {row['cpu_s']['fit_on_arrays']:.3f} s on arrays)",
                     flush=True,
                 )
     print(table(rows))
