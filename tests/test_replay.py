@@ -242,6 +242,10 @@ def test_the_daemons_model_profile_and_grade_model_apply_and_flags_go_over_them(
         config.write_text(text)
         code, _, err = replay(capsys, log, "--config", str(config))
         assert code == 65 and named in err and len(err.strip().splitlines()) == 1, err
+    # a calibration the daemon is still to write (calibrate_when_empty): none yet
+    missing = tmp_path / "to-be-written.cal.yaml"
+    config.write_text(f"truck:\n  calibration: {missing}\n  calibrate_when_empty: true\n")
+    assert masses("--config", str(config)) == shipped
     # the truck profile: its own shipped model
     config.write_text("truck:\n  profile: class5-tractor\n")
     tractor = masses("--truck", "class5-tractor")

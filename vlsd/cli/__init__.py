@@ -12,6 +12,7 @@ import os
 import sys
 import traceback
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vlsd import __version__
@@ -158,13 +159,16 @@ def log_config(
     aggregate = daemon.aggregate_config()
     if published_from is not None:
         aggregate = replace(aggregate, published_from=published_from)
+    configured = daemon.truck.calibration
+    if configured is not None and not Path(configured).exists():  # to be written (the daemon's
+        configured = None  # calibrate_when_empty): none yet, as the daemon has none
     return LogConfig(
         settings,
         aggregate,
         daemon.truck.profile if truck is None else truck,
         daemon.model if model is None else model,
         daemon.grade_model if grade_model is None else grade_model,
-        daemon.truck.calibration if calibration is None else calibration,
+        configured if calibration is None else calibration,
     )
 
 
