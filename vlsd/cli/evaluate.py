@@ -124,10 +124,8 @@ def _do_evaluate(args: argparse.Namespace) -> int:
         )
     grade_model = None
     if args.grade_model is not None:
-        grade_model = (
-            shipped.resolve(args.grade_model).stem,
-            shipped.load_grade_model(args.grade_model, truck),
-        )
+        grade_path = shipped.resolve(args.grade_model)
+        grade_model = (grade_path.stem, shipped.load_grade_model(str(grade_path), truck))
     aggregate = None
     if args.config is not None:
         from vlsd.config import load_config
