@@ -461,19 +461,10 @@ class TripFit:
         """`add_sample` for each of `samples` in order, on arrays (the bulk path's: a whole
         batch of a log's samples at once); `ends` split them into steps (increasing positions,
         the last len(samples)). Per step: whether it took a second, and `estimate()` after it.
-        The same arithmetic in the same order as one sample at a time (tests/test_tripfit.py);
-        with a calibration, one at a time."""
+        The same arithmetic in the same order as one sample at a time (tests/test_tripfit.py)."""
         out: list[tuple[bool, FitEstimate | None]] = []
-        if self.calibration is not None or not samples:
-            start = 0
-            for end in ends:
-                seconds = self.seconds
-                for sample in samples[start:end]:
-                    self.add_sample(*sample)
-                took = self.seconds != seconds
-                out.append((took, self.estimate() if took else None))
-                start = end
-            return out
+        if not samples:
+            return [(False, None)] * len(ends)
         t = np.array([s[0] for s in samples], dtype=np.float64)
         rows = np.array([s[1] for s in samples], dtype=np.float64)
         gated = np.array([s[2] for s in samples], dtype=bool)
@@ -569,20 +560,26 @@ class TripFit:
         """`_observe` on arrays, for whole seconds (seconds x samples x columns), the sums and
         the grade left as it leaves them: the samples (of `ends`) that end the seconds counted,
         and a call that gives this load's sums after the k-th of them."""
+        if self.calibration is not None:  # as `_observe`: the features, not the accelerations
+            features = self.calibration.fit_features(seconds[:, :, : len(FEATURES)])
+            seconds = np.concatenate([features, seconds[:, :, len(FEATURES) :]], axis=2)
         columns = seconds.transpose(2, 0, 1)  # column x second x sample
         speed, rpm = _means(columns[_SPEED]), _means(columns[_RPM])
         wheel = _means(columns[len(FEATURES)])
         sensed = _means(columns[len(FEATURES) + 1])
-        gears = [
-            self.model.params.nearest_gear(v, r, self._all_gears)
-            for v, r in zip(speed.tolist(), rpm.tolist(), strict=True)
-        ]
+        gears = np.array(
+            [
+                self.model.params.nearest_gear(v, r, self._all_gears)
+                for v, r in zip(speed.tolist(), rpm.tolist(), strict=True)
+            ],
+            dtype=np.int64,
+        )
         y = np.full(len(seconds), math.nan)
-        for gear in set(gears):
+        for gear in set(gears.tolist()):
             k = self._models.get(gear)
             if k is None:  # a gear too heavy in its rotating parts for the fit
                 continue
-            mine = np.array([g == gear for g in gears])
+            mine = gears == gear
             force = k.net_force_n(
                 columns[_SPEED][mine], columns[_RPM][mine], columns[_TORQUE][mine]
             )

@@ -11,7 +11,7 @@ import logging
 import os
 import sys
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -150,8 +150,6 @@ def log_config(
     section's pipeline settings (sources, gearbox, driveline, reference torque), profile and
     calibration, the model and grade model, and the aggregation section; each argument given
     (not None) over the file's. Without a file, the defaults."""
-    from dataclasses import replace
-
     from vlsd.config import DaemonConfig, load_config
 
     daemon = DaemonConfig() if config_file is None else load_config(config_file)
