@@ -44,6 +44,30 @@ torque_true 1.48 / 2.98 / 26.09, torque_wheel 2.85 / 2.74 / 19.26; held out, see
 31.39, torque_true 1.38 / 3.15 / 25.93. The best input correction on +-1.5 % hills, not the
 issue's 2 %; on +-3 % the corrected torque leaves pulls at full pedal with little torque, which
 the flat-trained network never saw (-26 % at 9 t). Not adopted.
+
+The fixed point swings apart where g sin(theta) passes a + g c_r: `torque_secant` solves the
+same equation by the secant method. `--torque-model` adds a network trained on corrected torque
+(bench/grade_torque.py, N4t), `--grade-model` N4g with its sixth input, each with the offset the
+pipeline estimates and with the offset a previous trip carried (`*_carried`). The summary also
+gives the worst error over the windows whose excitation (the accelerometer less the offset,
+plus g c_r: the force per kg that tells the mass) is at least 0.1 m/s^2; on hills of +-3 % some
+of the paper's pulls are on a descent, where the truck is pulled by the grade and the wheel force
+is near nought at any mass. Measured on 2026-12-21 (`--torque-model out/N4t.npz --grade-model
+vlsd/models/N4g.npz`), worst |error| % over T1-T3 and masses, flat / +-1.5 % / +-3 % / +-3 % on
+the windows of excitation >= 0.1 m/s^2 (seed 31: 14 of 18 windows; seed 47: 13 of 15):
+
+- seed 31 (6 masses as above): base 2.01 / 38.42 / 51.67 / 51.67, torque_secant 1.40 / 4.26 /
+  30.28 / 11.38, trained 1.91 / 6.05 / 56.30 / 4.54, trained_carried 2.94 / 3.35 / 56.25 / 3.94,
+  grade_input 2.57 / 5.88 / 24.20 / 3.30, grade_input_carried 2.36 / 2.54 / 21.89 / 2.74;
+- seed 47 at 7,000, 7,900, 8,800, 9,700 and 10,500 kg (a seed no variant was tuned on): base
+  1.75 / 37.94 / 48.99 / 48.99, torque_secant 2.00 / 4.52 / 6.92 / 6.92, trained 2.25 / 2.64 /
+  3.08 / 2.93, trained_carried 2.82 / 2.66 / 2.77 / 2.77, grade_input 3.15 / 2.01 / 37.05 / 2.58,
+  grade_input_carried 3.58 / 2.15 / 34.98 / 1.31;
+- seed 5 (the tuning seed of bench/grade_torque.py): trained 1.75 / 1.52 / 3.81, torque_secant
+  1.55 / 2.64 / 26.06.
+
+The six windows below 0.1 m/s^2 had -0.002 .. 0.098 m/s^2 (a pull at 0.2 m/s^2 on the flat
+has about 0.28); on them the variants were off by up to 56 % (trained) and 37 % (grade_input).
 """
 
 from __future__ import annotations
@@ -56,13 +80,21 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from grade_torque import driveline_slope
 
 from vlsd.dataset import road_and_wind_spec
-from vlsd.evaluate import ROAD_SEED_OFFSET, TEST_WINDOWS, Condition, _window_pipeline
+from vlsd.evaluate import (
+    ROAD_SEED_OFFSET,
+    TEST_WINDOWS,
+    Condition,
+    _window_pipeline,
+    previous_trip_offset,
+)
 from vlsd.model import LstmModel, load_model
 from vlsd.models import shipped
 from vlsd.pipeline import PipelineConfig
 from vlsd.pipeline.config import FEATURES
+from vlsd.pipeline.grade import grade_column
 from vlsd.rls import DrivelineModel
 from vlsd.sim.scenario import CycleRun
 from vlsd.truck import REFERENCE_TRUCK
@@ -71,11 +103,30 @@ ACCEL_VARIANTS = ("base", "window", "trip", "raw", "smooth1", "smooth3")
 # the grade taken off the torque input instead (`torque_corrected`): the grade from the speed's
 # centred slope, less the pipeline's offset estimate (AccelOffset) or the true offset; and from
 # the wheel slope less the pipeline's estimate
-TORQUE_VARIANTS = ("torque", "torque_true", "torque_wheel")
-VARIANTS = ACCEL_VARIANTS + TORQUE_VARIANTS
+TORQUE_VARIANTS = ("torque", "torque_true", "torque_wheel", "torque_secant")
+# a network trained on corrected torque (--torque-model, bench/grade_torque.py): the grade as it
+# was trained on (the averaged accelerometer less the wheel slope less the pipeline's offset
+# estimate; `trained_true`: less the simulator's offset), mass = f(mass) by secant, and
+# `trained_fp` by the fixed point; `trained_carried`: less the offset a previous trip of the
+# same truck left in the daemon's state file (vlsd.evaluate.previous_trip_offset, as
+# `vlsd evaluate --carried-offset`: another seed, rolling hills of +-1.5 %)
+TRAINED_VARIANTS = ("trained", "trained_true", "trained_fp", "trained_carried")
+# a network that reads the grade as a sixth input (--grade-model, N4g): its windows as the
+# pipeline gives them (the offset estimate) and with the carried offset
+GRADE_VARIANTS = ("grade_input", "grade_input_carried")
+VARIANTS = ACCEL_VARIANTS + TORQUE_VARIANTS + TRAINED_VARIANTS + GRADE_VARIANTS
 SPEED_COLUMN, ACCEL_COLUMN, RPM_COLUMN, TORQUE_COLUMN = 0, 1, 2, 3  # FEATURES' order
 SLOPE_HALF_SPAN = 5  # samples either side of the speed's centred slope
 FIXED_POINT_PASSES = 6
+SOLVE_KG = (2000.0, 30000.0)  # the secant's steps are kept within
+# A window's excitation: the force per kg the mass is told by, besides the air's, as a truck
+# with VDC2 knows it (its accelerometer less the offset estimate, a + g sin(theta), plus
+# g c_r). Where it is near nought (a pull down a hill: the grade accelerates the truck) the
+# wheel force is near nought at any mass, and no estimator can tell the mass; the summary also
+# gives the worst error over the windows of at least MIN_EXCITATION_MPS2.
+G_MPS2 = 9.81
+EXCITATION_MASS_KG = 8800.0  # c_r's mass (it moves c_r by a few percent over the range)
+MIN_EXCITATION_MPS2 = 0.1
 
 
 def centred_mean(values: np.ndarray, width: int) -> np.ndarray:
@@ -119,26 +170,52 @@ def speed_slope(speed: np.ndarray, dt: float) -> np.ndarray:
 
 
 def torque_corrected(
-    model: LstmModel, x: np.ndarray, grade_mps2: np.ndarray, driveline: DrivelineModel
+    model: LstmModel,
+    x: np.ndarray,
+    grade_mps2: np.ndarray,
+    driveline: DrivelineModel,
+    secant: bool = False,
 ) -> float:
     """The network's mass with the grade's share of the wheel force, m g sin(theta) per sample,
     taken off the torque input (through the top gear's driveline, its slope dF/dT at each
     sample's torque), so the window reads as on a flat road with the same acceleration; m is
     the network's own: each pass's mass sets the next pass's correction (on a 1.5 % grade a
-    pass shrinks the error by about g sin(theta) / (a + g c_r), a third)."""
-    speed, rpm, torque = x[:, SPEED_COLUMN], x[:, RPM_COLUMN], x[:, TORQUE_COLUMN]
-    slope = driveline.net_force_n(speed, rpm, torque + 1.0) - driveline.net_force_n(
-        speed, rpm, torque
-    )
-    mass = model.predict_one(x)
-    for _ in range(FIXED_POINT_PASSES):
+    pass shrinks the error by about g sin(theta) / (a + g c_r), a third). That factor passes 1
+    on steeper grades, where the passes swing apart: `secant` solves mass = f(mass) by the
+    secant method instead, the same number of network calls."""
+    torque = x[:, TORQUE_COLUMN]
+    per_kg = grade_mps2 / driveline_slope(driveline, x)  # N*m of torque per kg of mass
+
+    def f(mass: float) -> float:
         features = x.copy()
-        features[:, TORQUE_COLUMN] = torque - mass * grade_mps2 / slope
-        mass = model.predict_one(features)
-    return mass
+        features[:, TORQUE_COLUMN] = torque - mass * per_kg
+        return model.predict_one(features)
+
+    mass = model.predict_one(x)
+    if not secant:
+        for _ in range(FIXED_POINT_PASSES):
+            mass = f(mass)
+        return mass
+    before, after = mass, f(mass)  # h(m) = f(m) - m at two points, then secant steps
+    h_before = after - before
+    for _ in range(FIXED_POINT_PASSES - 1):
+        h_after = f(after) - after
+        if h_after == h_before or not math.isfinite(h_after):
+            break
+        step = after - h_after * (after - before) / (h_after - h_before)
+        before, h_before = after, h_after
+        after = min(max(step, SOLVE_KG[0]), SOLVE_KG[1])
+    return after
 
 
-def cycle(model: LstmModel, mass_kg: float, seed: int, condition: str) -> dict[str, Any]:
+def cycle(
+    model: LstmModel,
+    mass_kg: float,
+    seed: int,
+    condition: str,
+    trained: LstmModel | None = None,
+    grade_model: LstmModel | None = None,
+) -> dict[str, Any]:
     """T1-T3 of one test cycle: the network's error % per variant and window."""
     # with the grade input, so each window carries the pipeline's offset estimate
     # (vlsd.pipeline.grade.AccelOffset: NaN until 5 km are driven); the network reads its
@@ -162,8 +239,12 @@ def cycle(model: LstmModel, mass_kg: float, seed: int, condition: str) -> dict[s
                 x = w.x[:, : len(FEATURES)].copy()
                 found[wanted[k]] = (x, w.aux.copy(), len(differences), w.offset_mps2)
     errors: dict[str, dict[str, float]] = {}
+    excitation: dict[str, float] = {}
     driveline = DrivelineModel.of(REFERENCE_TRUCK, REFERENCE_TRUCK.top_gear)
+    rolling = G_MPS2 * REFERENCE_TRUCK.rolling_resistance_coefficient(EXCITATION_MASS_KG)
+    carried: float | None = None  # the previous trip's offset, where a trained model needs it
     for name, (x, aux, n, estimated_offset) in found.items():
+        excitation[name] = round(float(np.nanmean(aux[:, 2])) - estimated_offset + rolling, 4)
         trip_offset = float(np.mean(differences[:n])) if n else 0.0
         feats = variants(x, aux, run.ecus.accel_bias, trip_offset)
         found_kg = {v: model.predict_one(f) for v, f in feats.items()}
@@ -176,12 +257,30 @@ def cycle(model: LstmModel, mass_kg: float, seed: int, condition: str) -> dict[s
         }
         for v, grade in grades.items():
             found_kg[v] = torque_corrected(model, x, grade, driveline)
+        found_kg["torque_secant"] = torque_corrected(model, x, grades["torque"], driveline, True)
+        if (trained is not None or grade_model is not None) and carried is None:
+            bias = run.ecus.accel_bias
+            carried = previous_trip_offset(mass_kg, seed, bias, {}, config)["offset_mps2"]
+        averaged = aux[:, 2] - aux[:, 0]  # vlsd.pipeline.grade.grade_column's
+        if grade_model is not None:
+            assert carried is not None
+            for v, offset in (("grade_input", estimated_offset), ("grade_input_carried", carried)):
+                found_kg[v] = grade_model.predict_one(grade_column(x, aux, offset))
+        if trained is not None:
+            for v, grade, secant in (
+                ("trained", averaged - estimated_offset, True),
+                ("trained_true", averaged - run.ecus.accel_bias, True),
+                ("trained_fp", averaged - estimated_offset, False),
+                ("trained_carried", averaged - carried, True),
+            ):
+                found_kg[v] = torque_corrected(trained, x, grade, driveline, secant)
         errors[name] = {v: round(100.0 * (m / mass_kg - 1.0), 2) for v, m in found_kg.items()}
     return {
         "mass_kg": mass_kg,
         "condition": condition,
         "offset_mps2": run.ecus.accel_bias,
         "errors": errors,
+        "excitation_mps2": excitation,
     }
 
 
@@ -192,13 +291,22 @@ def main() -> None:
     parser.add_argument("--masses", default="7200,9000,10600")
     parser.add_argument("--conditions", default="flat,hills1.5,hills3")
     parser.add_argument("--json", default="out/bench-grade-input.json")
+    parser.add_argument(
+        "--torque-model", help="a network trained on corrected torque (bench/grade_torque.py)"
+    )
+    parser.add_argument("--grade-model", help="a network that reads the grade (N4g)")
     args = parser.parse_args()
     model = load_model(args.model)
+    trained = load_model(args.torque_model) if args.torque_model else None
+    grade_model = load_model(args.grade_model) if args.grade_model else None
+    shown = ACCEL_VARIANTS + TORQUE_VARIANTS
+    shown += TRAINED_VARIANTS if trained is not None else ()
+    shown += GRADE_VARIANTS if grade_model is not None else ()
     masses = [float(m) for m in args.masses.split(",")]
     rows = []
     for condition in args.conditions.split(","):
         for k, mass in enumerate(masses):
-            row = cycle(model, mass, args.seed * 1000 + k, condition)
+            row = cycle(model, mass, args.seed * 1000 + k, condition, trained, grade_model)
             rows.append(row)
             cells = " | ".join(
                 f"{w} " + " ".join(f"{v} {e:+.2f}" for v, e in errs.items())
@@ -209,12 +317,27 @@ def main() -> None:
     for condition in args.conditions.split(","):
         these = [r for r in rows if r["condition"] == condition]
         cells = []
-        for v in VARIANTS:
+        for v in shown:
             found = [e[v] for r in these for e in r["errors"].values()]
             worst = max((abs(e) for e in found if math.isfinite(e)), default=math.nan)
             missing = sum(not math.isfinite(e) for e in found)
             cells.append(f"{v} {worst:.2f}" + (f" (none at {missing})" if missing else ""))
         print(f"  {condition}: " + ", ".join(cells))
+    print(f"the same over the windows of excitation >= {MIN_EXCITATION_MPS2} m/s^2:")
+    for condition in args.conditions.split(","):
+        these = [r for r in rows if r["condition"] == condition]
+        kept = [
+            errs
+            for r in these
+            for w, errs in r["errors"].items()
+            if r["excitation_mps2"][w] >= MIN_EXCITATION_MPS2
+        ]
+        total = sum(len(r["errors"]) for r in these)
+        cells = []
+        for v in shown:
+            worst = max((abs(e[v]) for e in kept if math.isfinite(e[v])), default=math.nan)
+            cells.append(f"{v} {worst:.2f}")
+        print(f"  {condition} ({len(kept)} of {total} windows): " + ", ".join(cells))
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"model": args.model, "seed": args.seed, "rows": rows}, indent=2))
