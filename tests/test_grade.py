@@ -86,7 +86,7 @@ def test_offset_is_the_distance_weighted_mean_over_hills() -> None:
 def test_the_grade_rule_takes_off_a_known_offset() -> None:
     """A window on the flat whose accelerometer reads 0.08 m/s2 high looks like a 0.8 % grade:
     refused for it while the offset is not known, taken once it is; a real 1 % grade is still
-    refused."""
+    refused (down it, for the acceleration the force balance sees)."""
     rule = ActivationRule()
     t = np.arange(100) * 0.1
     accel = 0.2
@@ -102,7 +102,40 @@ def test_the_grade_rule_takes_off_a_known_offset() -> None:
     assert rule.accepts(x, sensed(0.0)) == ON_GRADE
     assert rule.accepts(x, sensed(0.0), offset_mps2=0.08) is None
     assert rule.accepts(x, sensed(1.0), offset_mps2=0.08) == ON_GRADE
-    assert rule.accepts(x, sensed(-1.0), offset_mps2=0.08) == ON_GRADE
+    # down a 1 % grade the force balance sees 0.2 - 0.098 m/s2: too little to tell the mass by
+    assert rule.accepts(x, sensed(-1.0), offset_mps2=0.08) == "accel_low"
+
+
+def test_the_rule_judges_the_force_balance_acceleration_once_the_offset_is_known() -> None:
+    """With the offset known, the rule's acceleration is what the accelerometer senses less it,
+    a + g sin(theta): a pull down a hill (the wheel speed rising at 0.2 m/s2, the grade doing
+    most of it) tells no mass and is refused, a slow pull up one is taken (by a model that
+    reads the grade: no grade refused); without the offset, the wheel speed's slope is judged
+    as before."""
+    reads_grade = ActivationRule(max_grade_pct=math.inf)
+    t = np.arange(100) * 0.1
+
+    def pull(accel: float, grade_pct: float) -> tuple[np.ndarray, np.ndarray]:
+        x = np.zeros((100, len(FEATURES)))
+        x[:, FEATURES.index("speed_mps")] = 20.0 + accel * t
+        x[:, FEATURES.index("accel_mps2")] = accel
+        x[:, FEATURES.index("pedal_pct")] = 40.0
+        g = 9.80665 * math.sin(math.atan(grade_pct / 100.0))
+        return x, np.column_stack([np.full(100, accel), np.full(100, accel + g + 0.03)])
+
+    down = pull(0.2, -2.0)  # sensed less offset: 0.2 - 0.196 = 0.004 m/s2
+    assert reads_grade.accepts(*down, offset_mps2=0.03) == "accel_low"
+    assert reads_grade.accepts(*down) is None  # offset unknown: the wheel slope, 0.2
+    assert ActivationRule().accepts(*down) == ON_GRADE  # (a flat network's: on a grade)
+    up = pull(0.05, 2.0)  # 0.05 + 0.196
+    assert reads_grade.accepts(*up, offset_mps2=0.03) is None
+    assert reads_grade.accepts(*up) == "accel_low"
+    assert ActivationRule().accepts(*up, offset_mps2=0.03) == ON_GRADE
+    flat = pull(0.16, 0.0)  # on the flat the same either way
+    assert reads_grade.accepts(*flat, offset_mps2=0.03) is None
+    assert reads_grade.accepts(*flat) is None
+    slow = pull(0.12, 0.0)
+    assert reads_grade.accepts(*slow, offset_mps2=0.03) == "accel_low"
 
 
 def test_a_constant_grade_reads_as_offset_and_a_large_one_is_not_taken() -> None:
@@ -239,15 +272,25 @@ def test_a_grade_model_paired_with_n4_takes_its_windows_on_grades(tmp_path: Path
             for w, _ in s.feed(msg):
                 got.setdefault(name, []).append(w)
     assert [w.t_end_s for w in got["pair"]] == [w.t_end_s for w in got["flat"]]
-    on_grade = [k for k, w in enumerate(got["flat"]) if w.reason == ON_GRADE]
+    # N4's verdicts as the pair's rule gives them, the offset known (ActivationRule.accepts)
+    pipeline = Pipeline(pair.config)
+    assert pipeline.accel_offset is not None
+    pipeline.accel_offset.restore({"offset_mps2": bias, "distance_m": 50_000.0})
+    windows = [w for f in frames for w in pipeline.feed(*f)]
+    verdicts = [ActivationRule().accepts(w.x, w.aux, 0.1, w.offset_mps2) for w in windows]
+    assert len(verdicts) == len(got["pair"])
+    on_grade = [k for k, v in enumerate(verdicts) if v == ON_GRADE]
     assert on_grade and pair.stats().grade_windows == len(on_grade)
     assert flat.stats().grade_windows == 0
     assert asked == [1] * len(on_grade)  # the grade model ran on those windows alone
+    # slow pulls up the grade, too slow for N4 alone (no offset: the wheel slope judged), are
+    # the grade model's in the pair (a + g sin(theta) judged)
+    assert any(got["flat"][k].reason == "accel_low" for k in on_grade)
     for k, w in enumerate(got["pair"]):
         if k in on_grade:  # the grade model's mass, used
             assert w.reason is None and w.mass_kg == got["grade"][k].mass_kg
-        else:  # N4's, its own verdict
-            assert (w.reason, w.mass_kg) == (got["flat"][k].reason, got["flat"][k].mass_kg)
+        else:  # N4's mass, and the rule's verdict
+            assert (w.reason, w.mass_kg) == (verdicts[k], got["flat"][k].mass_kg)
 
 
 def test_without_a_known_offset_the_pair_is_n4(tmp_path: Path) -> None:
@@ -318,17 +361,21 @@ def replay_summary(log: Path, *extra: str) -> dict[str, Any]:
 
 def test_replay_with_n4g_for_the_windows_on_hills(hills_log: Path) -> None:
     """`vlsd replay --grade-model N4g` on the hills: after 5 km the offset is known and N4g
-    takes the windows N4 refuses on the hills, and the published mass stays right. The pair's
-    N4 keeps its windows; the few more it takes are those the known offset brings under the
-    grade rule (N4 alone judges the grade with the offset in it); no other refusal moves."""
+    takes the windows N4 refuses on the hills, and the published mass stays right. With the
+    offset known, the pair's rule judges the acceleration the force balance sees (a + g
+    sin(theta)): pulls down the hills, which the wheel speed alone passes, are refused, and
+    slow pulls up them taken; no other refusal moves."""
     alone, pair = replay_summary(hills_log), replay_summary(hills_log, "--grade-model", "N4g")
     assert alone["grade_windows"] == 0 and pair["grade_windows"] > 20
-    refused = alone["activation_rejections"].pop("on_grade")
-    on_grade = pair["activation_rejections"].pop("on_grade")
+    assert pair["windows_accepted"] == alone["windows_accepted"]
+    moved = ("on_grade", "accel_low")
+    refused = {r: alone["activation_rejections"].pop(r) for r in moved}
+    judged = {r: pair["activation_rejections"].pop(r) for r in moved}
     assert pair["activation_rejections"] == alone["activation_rejections"]
-    offset_only = pair["windows_used"] - alone["windows_used"] - pair["grade_windows"]
-    assert 0 <= offset_only <= 0.05 * refused
-    assert on_grade == refused - pair["grade_windows"] - offset_only
+    assert judged["accel_low"] > refused["accel_low"]
+    assert alone["windows_used"] + sum(refused.values()) == pair["windows_used"] + sum(
+        judged.values()
+    )
     assert pair["mass_kg"] == pytest.approx(9000.0, rel=0.02)
 
 
