@@ -107,11 +107,11 @@ def test_the_grade_rule_takes_off_a_known_offset() -> None:
 
 
 def test_the_rule_judges_the_force_balance_acceleration_once_the_offset_is_known() -> None:
-    """With the offset known, the rule's acceleration is what the accelerometer senses less it,
+    """With the offset known, the rule also judges what the accelerometer senses less it,
     a + g sin(theta): a pull down a hill (the wheel speed rising at 0.2 m/s2, the grade doing
-    most of it) tells no mass and is refused, a slow pull up one is taken (by a model that
-    reads the grade: no grade refused); without the offset, the wheel speed's slope is judged
-    as before."""
+    most of it) tells no mass and is refused, also by a model that reads the grade (no grade
+    refused); a slow pull up one is still refused for its wheel speed. Without the offset, the
+    wheel speed's slope alone is judged, as before."""
     reads_grade = ActivationRule(max_grade_pct=math.inf)
     t = np.arange(100) * 0.1
 
@@ -128,9 +128,10 @@ def test_the_rule_judges_the_force_balance_acceleration_once_the_offset_is_known
     assert reads_grade.accepts(*down) is None  # offset unknown: the wheel slope, 0.2
     assert ActivationRule().accepts(*down) == ON_GRADE  # (a flat network's: on a grade)
     up = pull(0.05, 2.0)  # 0.05 + 0.196
-    assert reads_grade.accepts(*up, offset_mps2=0.03) is None
+    assert reads_grade.accepts(*up, offset_mps2=0.03) == "accel_low"
     assert reads_grade.accepts(*up) == "accel_low"
-    assert ActivationRule().accepts(*up, offset_mps2=0.03) == ON_GRADE
+    assert reads_grade.accepts(*pull(0.2, 2.0), offset_mps2=0.03) is None
+    assert ActivationRule().accepts(*pull(0.2, 2.0), offset_mps2=0.03) == ON_GRADE
     flat = pull(0.16, 0.0)  # on the flat the same either way
     assert reads_grade.accepts(*flat, offset_mps2=0.03) is None
     assert reads_grade.accepts(*flat) is None
@@ -283,9 +284,6 @@ def test_a_grade_model_paired_with_n4_takes_its_windows_on_grades(tmp_path: Path
     assert on_grade and pair.stats().grade_windows == len(on_grade)
     assert flat.stats().grade_windows == 0
     assert asked == [1] * len(on_grade)  # the grade model ran on those windows alone
-    # slow pulls up the grade, too slow for N4 alone (no offset: the wheel slope judged), are
-    # the grade model's in the pair (a + g sin(theta) judged)
-    assert any(got["flat"][k].reason == "accel_low" for k in on_grade)
     for k, w in enumerate(got["pair"]):
         if k in on_grade:  # the grade model's mass, used
             assert w.reason is None and w.mass_kg == got["grade"][k].mass_kg
@@ -362,9 +360,9 @@ def replay_summary(log: Path, *extra: str) -> dict[str, Any]:
 def test_replay_with_n4g_for_the_windows_on_hills(hills_log: Path) -> None:
     """`vlsd replay --grade-model N4g` on the hills: after 5 km the offset is known and N4g
     takes the windows N4 refuses on the hills, and the published mass stays right. With the
-    offset known, the pair's rule judges the acceleration the force balance sees (a + g
-    sin(theta)): pulls down the hills, which the wheel speed alone passes, are refused, and
-    slow pulls up them taken; no other refusal moves."""
+    offset known, the pair's rule also judges the acceleration the force balance sees (a + g
+    sin(theta)): pulls down the hills, which the wheel speed alone passes, are refused; no
+    other refusal moves."""
     alone, pair = replay_summary(hills_log), replay_summary(hills_log, "--grade-model", "N4g")
     assert alone["grade_windows"] == 0 and pair["grade_windows"] > 20
     assert pair["windows_accepted"] == alone["windows_accepted"]

@@ -4,12 +4,12 @@ The seed paper (section 4, Figures 8-11) finds the network's error small while t
 accelerates under pedal and large where "the gas pedal is released, and the engine brake is
 used"; it suggests "a very simple logic to activate the network" from the error's distribution
 over acceleration and pedal. `ActivationRule` is that logic, parameterised so its thresholds can
-be set from the evaluation's figures. Its acceleration is the one the force balance sees: the
-wheel speed's slope, and on a grade, where the accelerometer's offset is known (a grade input),
-a + g sin(theta), what the accelerometer senses less its offset. A pull down a hill is pulled by
-the grade: the wheel speed rises with little wheel force at any mass, and no estimator can tell
-the mass from it (bench/grade_input.py: on such windows of the paper's T1-T3 on hills of
-+-3 %, the networks that read the grade were up to 56 % off).
+be set from the evaluation's figures. Its acceleration is the wheel speed's slope, and where the
+accelerometer's offset is known (a grade input) also the one the force balance sees, a + g
+sin(theta): what the accelerometer senses less its offset. A pull down a hill is pulled by the
+grade: the wheel speed rises with little wheel force at any mass, and no estimator can tell the
+mass from it (bench/grade_input.py: on such windows of the paper's T1-T3 on hills of +-3 %, the
+networks that read the grade were up to 56 % off).
 
 Combination. The used windows' estimates (the last `history` of them) are combined by their
 median; the spread is the scaled median absolute deviation, 1.4826 * MAD, which estimates the
@@ -164,8 +164,8 @@ class ActivationRule:
         grade; samples `dt_s` apart; `aux`: the pipeline's accelerations,
         vlsd.pipeline.windows.AUX) may be used, else the reason why not. `offset_mps2`: the
         accelerometer's offset where it is known (vlsd.pipeline.grade), taken off what it
-        senses before the grade is judged; the acceleration `min_mean_accel_mps2` judges is
-        then what it senses (a + g sin(theta)), else the wheel speed's slope."""
+        senses before the grade is judged; `min_mean_accel_mps2` then judges both the wheel
+        speed's slope and what the accelerometer senses (a + g sin(theta)), else the slope."""
         if x.ndim != 2 or x.shape[1] < len(FEATURES) or x.shape[0] < 1:
             raise ValueError(
                 f"Expected a window of shape (T, {len(FEATURES)} or more), but got {x.shape}."
@@ -182,10 +182,11 @@ class ActivationRule:
             sensed_mean, sensed_finite = _mean(aux[1:, 1])
         if sensed_finite and offset_mps2 == offset_mps2:  # the offset known (not NaN)
             sensed_mean -= offset_mps2
-            # the acceleration the force balance sees: on a grade a + g sin(theta), what the
-            # accelerometer senses less its offset. A pull down a hill is pulled by the grade:
-            # its wheel force is near nought at any mass and tells none (bench/grade_input.py)
-            judged = sensed_mean
+            # also the acceleration the force balance sees: on a grade a + g sin(theta), what
+            # the accelerometer senses less its offset. A pull down a hill is pulled by the
+            # grade: its wheel force is near nought at any mass and tells none
+            # (bench/grade_input.py)
+            judged = min(accel_mean, sensed_mean)
         else:
             judged = accel_mean
         if judged < self.min_mean_accel_mps2:
