@@ -102,7 +102,9 @@ status_period_s: 1.0
 state_file: /var/lib/vlsd/state.json
 
 aggregation:
-  # Which windows may be used: pedal pressed, accelerating, pedal not let go.
+  # Which windows may be used: pedal pressed, accelerating, pedal not let go. The acceleration
+  # is the wheel speed's slope, and where the accelerometer's offset is known (a model that
+  # reads the grade, or grade_model) also a + g sin(grade), what the accelerometer senses less it.
   activation:
     min_mean_pedal_pct: 0.0
     min_mean_accel_mps2: 0.15
