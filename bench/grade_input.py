@@ -124,7 +124,6 @@ SOLVE_KG = (2000.0, 30000.0)  # the secant's steps are kept within
 # g c_r). Where it is near nought (a pull down a hill: the grade accelerates the truck) the
 # wheel force is near nought at any mass, and no estimator can tell the mass; the summary also
 # gives the worst error over the windows of at least MIN_EXCITATION_MPS2.
-G_MPS2 = 9.81
 EXCITATION_MASS_KG = 8800.0  # c_r's mass (it moves c_r by a few percent over the range)
 MIN_EXCITATION_MPS2 = 0.1
 
@@ -241,8 +240,12 @@ def cycle(
     errors: dict[str, dict[str, float]] = {}
     excitation: dict[str, float] = {}
     driveline = DrivelineModel.of(REFERENCE_TRUCK, REFERENCE_TRUCK.top_gear)
-    rolling = G_MPS2 * REFERENCE_TRUCK.rolling_resistance_coefficient(EXCITATION_MASS_KG)
-    carried: float | None = None  # the previous trip's offset, where a trained model needs it
+    truck = REFERENCE_TRUCK
+    rolling = truck.gravity_mps2 * truck.rolling_resistance_coefficient(EXCITATION_MASS_KG)
+    carried = math.nan  # the previous trip's offset, where a trained or grade model needs it
+    if trained is not None or grade_model is not None:
+        bias = run.ecus.accel_bias
+        carried = previous_trip_offset(mass_kg, seed, bias, {}, config)["offset_mps2"]
     for name, (x, aux, n, estimated_offset) in found.items():
         excitation[name] = round(float(np.nanmean(aux[:, 2])) - estimated_offset + rolling, 4)
         trip_offset = float(np.mean(differences[:n])) if n else 0.0
@@ -258,21 +261,17 @@ def cycle(
         for v, grade in grades.items():
             found_kg[v] = torque_corrected(model, x, grade, driveline)
         found_kg["torque_secant"] = torque_corrected(model, x, grades["torque"], driveline, True)
-        if (trained is not None or grade_model is not None) and carried is None:
-            bias = run.ecus.accel_bias
-            carried = previous_trip_offset(mass_kg, seed, bias, {}, config)["offset_mps2"]
-        averaged = aux[:, 2] - aux[:, 0]  # vlsd.pipeline.grade.grade_column's
         if grade_model is not None:
-            assert carried is not None
             for v, offset in (("grade_input", estimated_offset), ("grade_input_carried", carried)):
                 found_kg[v] = grade_model.predict_one(grade_column(x, aux, offset))
-        if trained is not None:
-            for v, grade, secant in (
-                ("trained", averaged - estimated_offset, True),
-                ("trained_true", averaged - run.ecus.accel_bias, True),
-                ("trained_fp", averaged - estimated_offset, False),
-                ("trained_carried", averaged - carried, True),
+        if trained is not None:  # the grade as N4g reads it (grade_column's last column)
+            for v, offset, secant in (
+                ("trained", estimated_offset, True),
+                ("trained_true", run.ecus.accel_bias, True),
+                ("trained_fp", estimated_offset, False),
+                ("trained_carried", carried, True),
             ):
+                grade = grade_column(x, aux, offset)[:, -1]
                 found_kg[v] = torque_corrected(trained, x, grade, driveline, secant)
         errors[name] = {v: round(100.0 * (m / mass_kg - 1.0), 2) for v, m in found_kg.items()}
     return {
@@ -282,6 +281,28 @@ def cycle(
         "errors": errors,
         "excitation_mps2": excitation,
     }
+
+
+def summary(
+    rows: list[dict[str, Any]], conditions: list[str], shown: tuple[str, ...], least: float
+) -> None:
+    """Per condition, each variant's worst |error| over the windows of excitation >= `least`."""
+    for condition in conditions:
+        these = [r for r in rows if r["condition"] == condition]
+        kept = [
+            errs
+            for r in these
+            for w, errs in r["errors"].items()
+            if r["excitation_mps2"][w] >= least
+        ]
+        total = sum(len(r["errors"]) for r in these)
+        cells = []
+        for v in shown:
+            found = [e[v] for e in kept]
+            worst = max((abs(e) for e in found if math.isfinite(e)), default=math.nan)
+            missing = sum(not math.isfinite(e) for e in found)
+            cells.append(f"{v} {worst:.2f}" + (f" (none at {missing})" if missing else ""))
+        print(f"  {condition} ({len(kept)} of {total} windows): " + ", ".join(cells))
 
 
 def main() -> None:
@@ -313,31 +334,11 @@ def main() -> None:
                 for w, errs in row["errors"].items()
             )
             print(f"{condition} {mass:.0f} kg (offset {row['offset_mps2']:+.4f}): {cells}")
+    conditions = args.conditions.split(",")
     print("worst |error| % over T1-T3 and masses:")
-    for condition in args.conditions.split(","):
-        these = [r for r in rows if r["condition"] == condition]
-        cells = []
-        for v in shown:
-            found = [e[v] for r in these for e in r["errors"].values()]
-            worst = max((abs(e) for e in found if math.isfinite(e)), default=math.nan)
-            missing = sum(not math.isfinite(e) for e in found)
-            cells.append(f"{v} {worst:.2f}" + (f" (none at {missing})" if missing else ""))
-        print(f"  {condition}: " + ", ".join(cells))
+    summary(rows, conditions, shown, -math.inf)
     print(f"the same over the windows of excitation >= {MIN_EXCITATION_MPS2} m/s^2:")
-    for condition in args.conditions.split(","):
-        these = [r for r in rows if r["condition"] == condition]
-        kept = [
-            errs
-            for r in these
-            for w, errs in r["errors"].items()
-            if r["excitation_mps2"][w] >= MIN_EXCITATION_MPS2
-        ]
-        total = sum(len(r["errors"]) for r in these)
-        cells = []
-        for v in shown:
-            worst = max((abs(e[v]) for e in kept if math.isfinite(e[v])), default=math.nan)
-            cells.append(f"{v} {worst:.2f}")
-        print(f"  {condition} ({len(kept)} of {total} windows): " + ", ".join(cells))
+    summary(rows, conditions, shown, MIN_EXCITATION_MPS2)
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"model": args.model, "seed": args.seed, "rows": rows}, indent=2))

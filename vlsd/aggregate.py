@@ -194,7 +194,7 @@ class ActivationRule:
         release = float(np.maximum.reduce(np.maximum.accumulate(pedal) - pedal))
         if release > self.max_pedal_release_pct:
             return "pedal_released"
-        if sensed_finite and len(x) > 1 and math.isfinite(self.max_grade_pct):
+        if sensed_finite and math.isfinite(self.max_grade_pct):  # (so len(x) > 1)
             # the window's mean acceleration is its change of speed over its length (no lag)
             speed = x[:, _SPEED]
             mean_accel = float(speed[-1] - speed[0]) / ((len(x) - 1) * dt_s)
