@@ -102,6 +102,35 @@ def test_a_sweep_on_ray_writes_its_networks_summary_and_pick(
     assert "| **" + summary["picked"] in (tmp_path / "sw" / "summary.md").read_text()
 
 
+def test_a_sweep_picking_the_ensemble_writes_every_member_as_one_model(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("VLSD_CACHE", str(tmp_path / "cache"))
+    argv = ["train", "--range-t", "1", "--stride", "110", "--epochs", "1", "--threads", "1"]
+    argv += ["--batch-size", "16", "--no-progress", "--workers", "1", "--seeds", "0,1,2"]
+    argv += ["--pick", "ensemble", "--heldout-cycles", "1", "--test-step-kg", "0"]
+    assert main([*argv, "-o", str(tmp_path / "e.npz"), "--sweep-dir", str(tmp_path / "sw")]) == 0
+    summary = json.loads((tmp_path / "sw" / "summary.json").read_text())
+    assert summary["picked"] == summary["picked_by"] == "ensemble"
+    rows = {r["name"]: r for r in summary["members"]}
+    assert list(rows)[-1] == "ensemble" and len(rows) == 4
+    ensemble = load_model(str(tmp_path / "e.npz"))
+    assert ensemble.hidden_sizes == [48, 48]
+    members = [load_model(str(tmp_path / "sw" / f"{n}.npz")) for n in list(rows)[:3]]
+    x = np.stack([m.feature_min + 0.5 * (m.feature_max - m.feature_min) for m in members[:1]])
+    x = np.repeat(x[:, None], ensemble.window_len, axis=1)
+    mean = np.mean([m.predict(x) for m in members], axis=0)
+    np.testing.assert_allclose(ensemble.predict(x), mean, rtol=0, atol=1e-6)
+    # its validation RMSE is measured, not any member's
+    val = ensemble.metadata["training"]["best_val_rmse_kg"]
+    assert rows["ensemble"]["val_rmse_kg"] == round(val, 1)
+    assert all(rows[n]["val_rmse_kg"] != rows["ensemble"]["val_rmse_kg"] for n in list(rows)[:3])
+    assert rows["ensemble"]["heldout"]["rmse_kg"] > 0
+    assert summary["steadiness"]["val_rmse_kg"]["max"] == max(
+        rows[n]["val_rmse_kg"] for n in list(rows)[:3]
+    )
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [

@@ -31,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "simulated truck + daemon on a virtual bus, estimate beside the truth"),
     "fleet": ("fleet", "replay a fleet's logs into one table of trips (Parquet, CSV; Ray)"),
     "calibrate": ("calibrate", "fit a truck's correction on its own trips of known mass"),
+    "ensemble": ("ensemble", "merge networks (e.g. one per training seed) into one model file"),
 }
 
 

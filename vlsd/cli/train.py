@@ -107,10 +107,11 @@ def add_sweep_options(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--pick",
-        choices=("heldout", "val"),
+        choices=("heldout", "val", "ensemble"),
         default="heldout",
         help="the network written to --output: the lowest RMSE on the held-out "
-        "cycles, or on the validation runs (never the test cycle)",
+        "cycles, or on the validation runs (never the test cycle), or every network as one "
+        "model file whose mass is their mean (vlsd ensemble)",
     )
     g.add_argument(
         "--heldout-cycles",

@@ -13,8 +13,10 @@ Each network is then judged, in this process, on
   at its own mass within the range. RMSE and worst |error| % over their gated windows;
 - the test cycle (the paper's tailored WLTC, T1-T6, `vlsd.evaluate`) at the test masses of its
   range, reported only: a network picked on the test cycle would make its figures optimistic.
-`--pick heldout` (or `val`) writes the network with the lowest RMSE there to `--output`; every
-network and `summary.json` / `summary.md` go to `--sweep-dir`.
+`--pick heldout` (or `val`) writes the network with the lowest RMSE there to `--output`;
+`--pick ensemble` writes every member as one model file whose mass is their mean
+(`vlsd.model.ensemble`), judged as a row of its own. Every network and `summary.json` /
+`summary.md` go to `--sweep-dir`.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import numpy as np
 from vlsd.dataset import Dataset, DatasetSpec, road_and_wind_spec, windows_of
 from vlsd.errors import UsageError
 from vlsd.fleet.engine import map_tasks
+from vlsd.model.ensemble import merge
 from vlsd.model.runtime import LstmModel
 from vlsd.pipeline import PipelineConfig
 from vlsd.sim.cycle import SpeedTrace
@@ -48,6 +51,7 @@ if TYPE_CHECKING:
 HELDOUT_SEED_OFFSET = 7_777_777_777
 HELDOUT_DURATION_S = 400.0
 TEST_WINDOWS_JUDGED = ("T1", "T2", "T3")  # accelerations: the windows the gate passes
+ENSEMBLE = "ensemble"  # the row and the pick of --pick ensemble: every member as one model
 
 Mapper = Callable[..., Iterable[Any]]  # map_tasks(fn, items, shared=..., cpus_per_task=...)
 
@@ -193,7 +197,7 @@ def judge(
     row: dict[str, Any] = {
         "name": name,
         "val_rmse_kg": round(float(t["best_val_rmse_kg"]), 1),
-        "best_epoch": t["best_epoch"],
+        "best_epoch": t.get("best_epoch"),  # none for an ensemble
         "wall_s": t["wall_s"],
     }
     if heldout is not None:
@@ -236,7 +240,7 @@ def markdown(summary: dict[str, Any]) -> str:
             r.get("test_t13_worst_pct", "-"),
             t.get("T4", "-"),
             t.get("T5", "-"),
-            r["best_epoch"],
+            "-" if r["best_epoch"] is None else r["best_epoch"],
             round(r["wall_s"]),
         ]
         lines.append("| " + " | ".join("-" if c is None else str(c) for c in cells) + " |")
@@ -249,6 +253,16 @@ def _steadiness(values: list[float | None]) -> dict[str, float] | None:
     if len(vals) < 2:
         return None
     return {"min": min(vals), "max": max(vals), "sd": round(float(np.std(vals, ddof=1)), 3)}
+
+
+def ensemble_of(ds: Dataset, grid: Sequence[Member], results: Sequence[TrainResult]) -> TrainResult:
+    """Every member as one model file (`vlsd.model.ensemble`), its validation RMSE measured on
+    the members' validation runs."""
+    weights, metadata = merge([r.model() for r in results], names=[m.name for m in grid])
+    _, _, xv, yv = ds.split()
+    rmse = float(np.sqrt(np.mean((LstmModel(weights, metadata).predict(xv) - yv) ** 2)))
+    metadata["training"] = {**metadata["training"], "best_val_rmse_kg": rmse}
+    return TrainResult(weights, metadata)
 
 
 def run_sweep(
@@ -283,39 +297,48 @@ def run_sweep(
         result.save(str(out_dir / f"{member.name}.npz"))
         rows.append(judge(member.name, result.model(), heldout, test_windows))
         say(f"  {member.name}: {json.dumps({k: v for k, v in rows[-1].items() if k != 'name'})}")
-    chosen = pick(rows, pick_by)
-    picked = results[chosen]
+    if args.pick == "ensemble":
+        picked = ensemble_of(ds, grid, results)
+        rows.append(judge(ENSEMBLE, picked.model(), heldout, test_windows))
+        say(f"  {ENSEMBLE}: {json.dumps({k: v for k, v in rows[-1].items() if k != 'name'})}")
+        chosen_name, pick_by = ENSEMBLE, "ensemble"
+    else:
+        chosen = pick(rows, pick_by)
+        picked, chosen_name = results[chosen], grid[chosen].name
     picked.metadata["sweep"] = {
-        "picked": grid[chosen].name,
+        "picked": chosen_name,
         "picked_by": pick_by,
         "members": [m.name for m in grid],
         "summary": str(out_dir / "summary.json"),
     }
     picked.save(args.output)
+    singles = rows[: len(grid)]
     summary = {
         "command": metadata["command"],
         "range_t": spec.range_t,
         "dataset": metadata["dataset"],
         "picked_by": pick_by,
-        "picked": grid[chosen].name,
+        "picked": chosen_name,
         "heldout_cycles": args.heldout_cycles,
         "heldout_windows": 0 if heldout is None else len(heldout[1]),
         "test_step_kg": args.test_step_kg,
         "members": rows,
-        "steadiness": {
-            "val_rmse_kg": _steadiness([r["val_rmse_kg"] for r in rows]),
-            "heldout_rmse_kg": _steadiness([r.get("heldout", {}).get("rmse_kg") for r in rows]),
-            "test_t13_worst_pct": _steadiness([r.get("test_t13_worst_pct") for r in rows]),
+        "steadiness": {  # over the members (not the ensemble's row)
+            "val_rmse_kg": _steadiness([r["val_rmse_kg"] for r in singles]),
+            "heldout_rmse_kg": _steadiness([r.get("heldout", {}).get("rmse_kg") for r in singles]),
+            "test_t13_worst_pct": _steadiness([r.get("test_t13_worst_pct") for r in singles]),
         },
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     (out_dir / "summary.md").write_text(markdown(summary))
-    say(f"wrote {args.output} ({grid[chosen].name}, picked by {pick_by}) and {out_dir}/")
+    say(f"wrote {args.output} ({chosen_name}, picked by {pick_by}) and {out_dir}/")
     return 0
 
 
 __all__ = [
+    "ENSEMBLE",
     "Member",
+    "ensemble_of",
     "heldout_set",
     "heldout_trace",
     "judge",
