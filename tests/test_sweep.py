@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 
@@ -19,7 +20,13 @@ from vlsd.fleet.engine import map_tasks
 from vlsd.model import load_model
 from vlsd.pipeline import FEATURES, PipelineConfig
 from vlsd.train import TrainConfig, train
-from vlsd.train.sweep import Member, heldout_masses, heldout_trace, train_members
+from vlsd.train.sweep import (
+    Member,
+    heldout_masses,
+    heldout_set,
+    heldout_trace,
+    train_members,
+)
 
 SPEC = DatasetSpec(range_t=4, masses=2, manoeuvre_stride=40)  # 2 masses x 11 runs
 CONFIG = PipelineConfig(accel_source="wheel")
@@ -67,6 +74,17 @@ def test_heldout_cycles_are_seeded_drives_in_the_gates_speeds() -> None:
     assert accel.max() > 0.05 and accel.min() < -0.05 and np.abs(accel).max() <= 0.5 + 1e-9
     masses = heldout_masses(SPEC, 4)
     assert masses == [7300.0, 8300.0, 9300.0, 10300.0]  # the middle of each quarter of R4
+
+
+def test_heldout_windows_of_a_network_reading_the_grade_are_those_where_it_is_known() -> None:
+    """Its grade is NaN until the accelerometer's offset is known (5 km): those windows are left
+    out, the later ones judged."""
+    serial = partial(map_tasks, workers=1)
+    x, y = heldout_set(SPEC, CONFIG, 1, serial)
+    xg, yg = heldout_set(SPEC, replace(CONFIG, grade_input=True), 1, serial)
+    assert np.all(np.isfinite(xg)) and xg.shape[2] == x.shape[2] + 1
+    assert 0 < len(xg) < len(x) and set(yg) == set(y)
+    np.testing.assert_array_equal(xg[:, :, :-1], x[len(x) - len(xg) :])  # the last ones
 
 
 def test_a_sweep_on_ray_writes_its_networks_summary_and_pick(

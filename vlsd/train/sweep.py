@@ -144,8 +144,10 @@ def heldout_set(
     per_cycle = mapper(_heldout_cycle, list(enumerate(masses)), shared=(spec, config))
     xs, ys = [], []
     for mass, windows in zip(masses, per_cycle, strict=True):
-        xs += windows
-        ys += [mass] * len(windows)
+        # a network reading the grade has none (NaN) until the accelerometer's offset is known
+        finite = [x for x in windows if np.all(np.isfinite(x))]
+        xs += finite
+        ys += [mass] * len(finite)
     if not xs:
         raise UsageError(f"the {n} held-out cycles gave no gated window")
     return np.stack(xs), np.asarray(ys)
@@ -285,6 +287,8 @@ def run_sweep(
     say = partial(print, file=sys.stderr)
     say(f"sweep: {len(grid)} networks")
     results = train_members(ds, metadata, grid, mapper)
+    for member, result in zip(grid, results, strict=True):  # saved before anything can fail
+        result.save(str(out_dir / f"{member.name}.npz"))
     heldout = None
     if args.heldout_cycles:
         heldout = heldout_set(spec, config, args.heldout_cycles, mapper)
@@ -294,7 +298,6 @@ def run_sweep(
         test_windows = test_cycle_windows(spec, config, args.test_step_kg, mapper, truck)
     rows = []
     for member, result in zip(grid, results, strict=True):
-        result.save(str(out_dir / f"{member.name}.npz"))
         rows.append(judge(member.name, result.model(), heldout, test_windows))
         say(f"  {member.name}: {json.dumps({k: v for k, v in rows[-1].items() if k != 'name'})}")
     if args.pick == "ensemble":
