@@ -213,7 +213,7 @@ def cycle(
     seed: int,
     condition: str,
     trained: LstmModel | None = None,
-    grade_model: LstmModel | None = None,
+    grade_models: dict[str, LstmModel] | None = None,
 ) -> dict[str, Any]:
     """T1-T3 of one test cycle: the network's error % per variant and window."""
     # with the grade input, so each window carries the pipeline's offset estimate
@@ -243,7 +243,8 @@ def cycle(
     truck = REFERENCE_TRUCK
     rolling = truck.gravity_mps2 * truck.rolling_resistance_coefficient(EXCITATION_MASS_KG)
     carried = math.nan  # the previous trip's offset, where a trained or grade model needs it
-    if trained is not None or grade_model is not None:
+    grade_models = grade_models or {}
+    if trained is not None or grade_models:
         bias = run.ecus.accel_bias
         carried = previous_trip_offset(mass_kg, seed, bias, {}, config)["offset_mps2"]
     for name, (x, aux, n, estimated_offset) in found.items():
@@ -261,9 +262,9 @@ def cycle(
         for v, grade in grades.items():
             found_kg[v] = torque_corrected(model, x, grade, driveline)
         found_kg["torque_secant"] = torque_corrected(model, x, grades["torque"], driveline, True)
-        if grade_model is not None:
+        for suffix, grade_model in grade_models.items():
             for v, offset in (("grade_input", estimated_offset), ("grade_input_carried", carried)):
-                found_kg[v] = grade_model.predict_one(grade_column(x, aux, offset))
+                found_kg[v + suffix] = grade_model.predict_one(grade_column(x, aux, offset))
         if trained is not None:  # the grade as N4g reads it (grade_column's last column)
             for v, offset, secant in (
                 ("trained", estimated_offset, True),
@@ -315,19 +316,30 @@ def main() -> None:
     parser.add_argument(
         "--torque-model", help="a network trained on corrected torque (bench/grade_torque.py)"
     )
-    parser.add_argument("--grade-model", help="a network that reads the grade (N4g)")
+    parser.add_argument(
+        "--grade-model",
+        action="append",
+        default=[],
+        help="a network that reads the grade (N4g); given more than once, each on the same "
+        "windows, its variants named grade_input:FILE-STEM",
+    )
     args = parser.parse_args()
     model = load_model(args.model)
     trained = load_model(args.torque_model) if args.torque_model else None
-    grade_model = load_model(args.grade_model) if args.grade_model else None
-    shown = ACCEL_VARIANTS + TORQUE_VARIANTS
+    suffixes = (
+        [""] if len(args.grade_model) == 1 else [f":{Path(p).stem}" for p in args.grade_model]
+    )
+    if len(set(suffixes)) != len(suffixes):
+        parser.error(f"expected grade models of distinct file names, but got {args.grade_model}")
+    grade_models = {s: load_model(p) for s, p in zip(suffixes, args.grade_model, strict=True)}
+    shown: tuple[str, ...] = ACCEL_VARIANTS + TORQUE_VARIANTS
     shown += TRAINED_VARIANTS if trained is not None else ()
-    shown += GRADE_VARIANTS if grade_model is not None else ()
+    shown += tuple(v + s for s in grade_models for v in GRADE_VARIANTS)
     masses = [float(m) for m in args.masses.split(",")]
     rows = []
     for condition in args.conditions.split(","):
         for k, mass in enumerate(masses):
-            row = cycle(model, mass, args.seed * 1000 + k, condition, trained, grade_model)
+            row = cycle(model, mass, args.seed * 1000 + k, condition, trained, grade_models)
             rows.append(row)
             cells = " | ".join(
                 f"{w} " + " ".join(f"{v} {e:+.2f}" for v, e in errs.items())
