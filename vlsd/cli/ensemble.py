@@ -7,7 +7,7 @@ import argparse
 import shlex
 import sys
 
-from vlsd.cli import COMMANDS
+from vlsd.cli import add_command
 from vlsd.errors import DataError, UsageError, check_writable
 from vlsd.model import load_model, save_model
 from vlsd.model.ensemble import merge
@@ -15,10 +15,10 @@ from vlsd.models import resolve
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
+    p = add_command(
+        sub,
         "ensemble",
-        help=COMMANDS["ensemble"][1],
-        description="Merge networks trained for the same inputs, windows, gate, mass range and "
+        "Merge networks trained for the same inputs, windows, gate, mass range and "
         "truck profile (e.g. one per training seed: vlsd train --seeds ...) into one model "
         "file: their layers side by side, block-diagonal, the head their mean.",
     )
