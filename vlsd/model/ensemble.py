@@ -38,11 +38,6 @@ SHARED_KEYS = (
 )
 
 
-def _span(model: LstmModel) -> np.ndarray:
-    span = model.feature_max - model.feature_min
-    return np.where(span > 0, span, 1.0)
-
-
 def merge(
     models: Sequence[LstmModel], names: Sequence[str] | None = None
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -66,12 +61,12 @@ def merge(
     sizes = [sum(m.hidden_sizes[layer] for m in models) for layer in range(n_layers)]
     shapes = weight_shapes(first.n_features, sizes)
     out = {name: np.zeros(shape) for name, shape in shapes.items()}
-    span_1, t_span_1 = _span(first), first.target_max_kg - first.target_min_kg
+    span_1, t_span_1 = first.feature_span, first.target_span_kg
     starts = [0] * n_layers  # where each layer's block of the current member begins
     head_bias = 0.0
     for model in models:
         w = {name: np.asarray(a, dtype=np.float64) for name, a in model.weights.items()}
-        span_k = _span(model)
+        span_k = model.feature_span
         for layer, hidden in enumerate(model.hidden_sizes):
             name, start = f"lstm{layer + 1}", starts[layer]
             rows = np.concatenate(
@@ -90,7 +85,7 @@ def merge(
             out[f"{name}.weight_hh"][np.ix_(rows, own)] = w[f"{name}.weight_hh"]
             out[f"{name}.bias"][rows] = bias
             starts[layer] += hidden
-        t_span_k = model.target_max_kg - model.target_min_kg
+        t_span_k = model.target_span_kg
         last = starts[-1] - model.hidden_sizes[-1]
         scale = t_span_k / (len(models) * t_span_1)
         out["head.weight"][0, last : starts[-1]] = w["head.weight"][0] * scale

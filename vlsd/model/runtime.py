@@ -147,6 +147,16 @@ class LstmModel:
         self._fuse()
 
     @property
+    def feature_span(self) -> np.ndarray:
+        """Each feature's min-max span, 1 where the training data held one value."""
+        span = self.feature_max - self.feature_min
+        return np.where(span > 0, span, 1.0)
+
+    @property
+    def target_span_kg(self) -> float:
+        return self.target_max_kg - self.target_min_kg
+
+    @property
     def parameter_count(self) -> int:
         return sum(int(a.size) for a in self.weights.values())
 
@@ -160,8 +170,7 @@ class LstmModel:
         block_of = {"g": 0, "f": 1, "i": 2, "o": 3}
         # Columns: what the product reads, [h (all layers) | x (layer 1's input) | 1].
         fused = np.zeros((4 * s, s + n_f + 1))
-        span = self.feature_max - self.feature_min
-        span = np.where(span > 0, span, 1.0)
+        span = self.feature_span
         w = self.weights
         for layer, hidden in enumerate(sizes):
             name = f"lstm{layer + 1}"
@@ -184,7 +193,7 @@ class LstmModel:
                     fused[dst, s : s + n_f] = scale * w_ih[src] / span
                     fused[dst, -1] -= scale * w_ih[src] @ (self.feature_min / span)
         # mass = target_min + y_norm * target_span, folded into the head.
-        t_span = self.target_max_kg - self.target_min_kg
+        t_span = self.target_span_kg
         self._head_w = w["head.weight"].astype(np.float64)[0] * t_span
         self._head_b = float(w["head.bias"][0]) * t_span + self.target_min_kg
         self._fused = fused

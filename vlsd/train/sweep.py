@@ -296,17 +296,18 @@ def run_sweep(
     if args.test_step_kg:
         truck = load_profile(args.truck)
         test_windows = test_cycle_windows(spec, config, args.test_step_kg, mapper, truck)
+    judged = [(member.name, result) for member, result in zip(grid, results, strict=True)]
+    if args.pick == "ensemble":  # judged as a row of its own, after the members
+        judged.append((ENSEMBLE, ensemble_of(ds, grid, results)))
     rows = []
-    for member, result in zip(grid, results, strict=True):
-        rows.append(judge(member.name, result.model(), heldout, test_windows))
-        say(f"  {member.name}: {json.dumps({k: v for k, v in rows[-1].items() if k != 'name'})}")
+    for name, result in judged:
+        rows.append(judge(name, result.model(), heldout, test_windows))
+        say(f"  {name}: {json.dumps({k: v for k, v in rows[-1].items() if k != 'name'})}")
+    singles = rows[: len(grid)]
     if args.pick == "ensemble":
-        picked = ensemble_of(ds, grid, results)
-        rows.append(judge(ENSEMBLE, picked.model(), heldout, test_windows))
-        say(f"  {ENSEMBLE}: {json.dumps({k: v for k, v in rows[-1].items() if k != 'name'})}")
-        chosen_name, pick_by = ENSEMBLE, "ensemble"
+        (chosen_name, picked), pick_by = judged[-1], "ensemble"
     else:
-        chosen = pick(rows, pick_by)
+        chosen = pick(singles, pick_by)
         picked, chosen_name = results[chosen], grid[chosen].name
     picked.metadata["sweep"] = {
         "picked": chosen_name,
@@ -315,7 +316,6 @@ def run_sweep(
         "summary": str(out_dir / "summary.json"),
     }
     picked.save(args.output)
-    singles = rows[: len(grid)]
     summary = {
         "command": metadata["command"],
         "range_t": spec.range_t,
