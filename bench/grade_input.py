@@ -113,7 +113,7 @@ TORQUE_VARIANTS = ("torque", "torque_true", "torque_wheel", "torque_secant")
 TRAINED_VARIANTS = ("trained", "trained_true", "trained_fp", "trained_carried")
 # a network that reads the grade as a sixth input (--grade-model, N4g): its windows as the
 # pipeline gives them (the offset estimate) and with the carried offset
-GRADE_VARIANTS = ("grade_input", "grade_input_carried")
+GRADE_VARIANTS = ("grade_input", "grade_input_carried", "grade_input_true")
 VARIANTS = ACCEL_VARIANTS + TORQUE_VARIANTS + TRAINED_VARIANTS + GRADE_VARIANTS
 SPEED_COLUMN, ACCEL_COLUMN, RPM_COLUMN, TORQUE_COLUMN = 0, 1, 2, 3  # FEATURES' order
 SLOPE_HALF_SPAN = 5  # samples either side of the speed's centred slope
@@ -239,6 +239,7 @@ def cycle(
                 found[wanted[k]] = (x, w.aux.copy(), len(differences), w.offset_mps2)
     errors: dict[str, dict[str, float]] = {}
     excitation: dict[str, float] = {}
+    offset_error: dict[str, dict[str, float]] = {}  # each offset used less the true one
     driveline = DrivelineModel.of(REFERENCE_TRUCK, REFERENCE_TRUCK.top_gear)
     truck = REFERENCE_TRUCK
     rolling = truck.gravity_mps2 * truck.rolling_resistance_coefficient(EXCITATION_MASS_KG)
@@ -263,7 +264,11 @@ def cycle(
             found_kg[v] = torque_corrected(model, x, grade, driveline)
         found_kg["torque_secant"] = torque_corrected(model, x, grades["torque"], driveline, True)
         for suffix, grade_model in grade_models.items():
-            for v, offset in (("grade_input", estimated_offset), ("grade_input_carried", carried)):
+            for v, offset in (
+                ("grade_input", estimated_offset),
+                ("grade_input_carried", carried),
+                ("grade_input_true", run.ecus.accel_bias),
+            ):
                 found_kg[v + suffix] = grade_model.predict_one(grade_column(x, aux, offset))
         if trained is not None:  # the grade as N4g reads it (grade_column's last column)
             for v, offset, secant in (
@@ -275,12 +280,17 @@ def cycle(
                 grade = grade_column(x, aux, offset)[:, -1]
                 found_kg[v] = torque_corrected(trained, x, grade, driveline, secant)
         errors[name] = {v: round(100.0 * (m / mass_kg - 1.0), 2) for v, m in found_kg.items()}
+        offset_error[name] = {
+            "pipeline": round(estimated_offset - run.ecus.accel_bias, 5),
+            "carried": round(carried - run.ecus.accel_bias, 5),
+        }
     return {
         "mass_kg": mass_kg,
         "condition": condition,
         "offset_mps2": run.ecus.accel_bias,
         "errors": errors,
         "excitation_mps2": excitation,
+        "offset_error_mps2": offset_error,
     }
 
 

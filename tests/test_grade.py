@@ -53,8 +53,8 @@ def test_mean_signal_is_the_mean_of_its_sources_values_over_the_span() -> None:
 
 def drive(offset: float, grade: float = 0.0, hills_pct: float = 1.5, km: float = 20.0):
     """Ticks of a truck over rolling hills (+-hills_pct every 1,000 m, plus a constant grade %)
-    at a speed that swings by 3 m/s every minute: (t, speed, wheel slope, accelerometer), the
-    accelerometer noisy, the speed 0.15 s late and the slope 0.5 s late."""
+    at a speed that swings by 3 m/s every minute: (t, speed, accelerometer), the accelerometer
+    noisy and the speed 0.15 s late."""
     rng = np.random.default_rng(3)
     dt = 0.1
     t = np.arange(0.0, km * 1000.0 / 20.0, dt)
@@ -64,22 +64,21 @@ def drive(offset: float, grade: float = 0.0, hills_pct: float = 1.5, km: float =
     theta = np.arctan(hills_pct / 100.0 * np.sin(2 * math.pi * x / 1000.0) + grade / 100.0)
     s = a + G_MPS2 * np.sin(theta) + offset + rng.normal(0.0, 0.05, len(t))
     late_v = np.interp(t - 0.15, t, v)
-    slope = np.interp(t - 0.5, t, a)
-    return zip(t.tolist(), late_v.tolist(), slope.tolist(), s.tolist(), strict=True)
+    return zip(t.tolist(), late_v.tolist(), s.tolist(), strict=True)
 
 
 def test_offset_is_the_distance_weighted_mean_over_hills() -> None:
-    est = AccelOffset(0.1, 0.5)
+    est = AccelOffset(0.1)
     values = []
-    for t, v, slope, s in drive(offset=0.03):
-        est.tick(t, v, slope, s)
+    for t, v, s in drive(offset=0.03):
+        est.tick(t, v, s)
         values.append((est.distance_m, est.value()))
     assert all(math.isnan(value) for d, value in values if d < 5000.0)  # not known yet
     assert est.distance_m == pytest.approx(20000.0, rel=0.01)
     assert est.value() == pytest.approx(0.03, abs=0.002)
-    uncounted = AccelOffset(0.1, 0.5)  # the ticks a standing or braking truck gives
-    for t, v, slope, s in drive(offset=0.03, km=6.0):
-        uncounted.tick(t, math.nan if t < 60 else v, 0.8 if t < 120 else slope, s)
+    uncounted = AccelOffset(0.1)  # the ticks without a fresh speed or accelerometer
+    for t, v, s in drive(offset=0.03, km=6.0):
+        uncounted.tick(t, math.nan if t < 60 else v, math.nan if 100 <= t < 160 else s)
     assert uncounted.distance_m == pytest.approx(6000.0 - 120 * 20.0, rel=0.05)
 
 
@@ -142,9 +141,9 @@ def test_the_rule_judges_the_force_balance_acceleration_once_the_offset_is_known
 def test_a_constant_grade_reads_as_offset_and_a_large_one_is_not_taken() -> None:
     """The limit the module states: a trip on one grade cannot tell it from the mounting."""
     for grade, known in ((0.8, True), (2.0, False)):
-        est = AccelOffset(0.1, 0.5)
-        for t, v, slope, s in drive(offset=0.0, grade=grade, hills_pct=0.0):
-            est.tick(t, v, slope, s)
+        est = AccelOffset(0.1)
+        for t, v, s in drive(offset=0.0, grade=grade, hills_pct=0.0):
+            est.tick(t, v, s)
         if known:
             assert est.value() == pytest.approx(G_MPS2 * math.sin(math.atan(0.008)), abs=0.002)
         else:  # 0.196 m/s^2: beyond MAX_OFFSET_MPS2
@@ -195,28 +194,28 @@ def test_the_shipped_grade_model_by_name(tmp_path: Path) -> None:
 
 def test_the_offset_is_carried_into_a_later_trip() -> None:
     """The daemon's state file keeps it: a later trip knows it from its first tick."""
-    est = AccelOffset(0.1, 0.5)
-    for t, v, slope, s in drive(offset=0.03):
-        est.tick(t, v, slope, s)
+    est = AccelOffset(0.1)
+    for t, v, s in drive(offset=0.03):
+        est.tick(t, v, s)
     carried = est.carried()
     assert carried["distance_m"] == pytest.approx(est.distance_m)
-    later = AccelOffset(0.1, 0.5)
+    later = AccelOffset(0.1)
     assert math.isnan(later.value())
     later.restore(carried)
     assert later.value() == pytest.approx(est.value(), abs=1e-12)  # before any tick
-    for t, v, slope, s in drive(offset=0.03, km=6.0):
-        later.tick(t, v, slope, s)
+    for t, v, s in drive(offset=0.03, km=6.0):
+        later.tick(t, v, s)
     assert later.distance_m == pytest.approx(26000.0, rel=0.01)
     assert later.value() == pytest.approx(0.03, abs=0.002)
-    climb = AccelOffset(0.1, 0.5)  # a trip up a long 2 % grade: it reads as offset, but
+    climb = AccelOffset(0.1)  # a trip up a long 2 % grade: it reads as offset, but
     climb.restore({"offset_mps2": 0.03, "distance_m": 20000.0})
-    for t, v, slope, s in drive(offset=0.03, grade=2.0, hills_pct=0.0, km=6.0):
-        climb.tick(t, v, slope, s)
+    for t, v, s in drive(offset=0.03, grade=2.0, hills_pct=0.0, km=6.0):
+        climb.tick(t, v, s)
     assert climb.value() == 0.03  # the trip's grade column keeps the offset carried in
     grade_force = G_MPS2 * math.sin(math.atan(0.02))  # the next trip's is the distance's mean
     want = (0.03 * 20000.0 + (0.03 + grade_force) * 6000.0) / 26000.0
     assert climb.carried()["offset_mps2"] == pytest.approx(want, abs=0.003)
-    far = AccelOffset(0.1, 0.5)
+    far = AccelOffset(0.1)
     far.restore({"offset_mps2": 0.01, "distance_m": 1e9})  # capped: a remount is relearned
     assert far.distance_m == grade_module.MAX_CARRIED_M and far.value() == pytest.approx(0.01)
     for bad in ({"offset_mps2": math.nan, "distance_m": 1.0}, {"offset_mps2": "0.1"}, {}):

@@ -216,6 +216,27 @@ def test_energy_books_balance_over_a_run() -> None:
     assert abs(residual) < 1e-6 * work
 
 
+def test_the_felt_acceleration_integrates_to_the_speed() -> None:
+    """The clutch closes in one step and the speed steps with it; what the accelerometer feels
+    (felt_accel_mps2) carries each step over CLUTCH_FELT_S, so over a run from a standstill to
+    a standstill it integrates to no change of speed, and weighted by the speed to no change
+    of kinetic energy (vlsd.pipeline.grade weighs it so). The step's own acceleration does not."""
+    truck = Truck(P, 9000.0)
+    truck.reset(0.0)
+    felt, own, felt_v, own_v = [], [], [], []
+    for k in range(9000):
+        s = truck.step(DT, 1.0 if k * DT < 35.0 else 0.0, 0.0 if k * DT < 60.0 else 0.5)
+        felt.append(s.felt_accel_mps2 * DT)
+        own.append(s.accel_mps2 * DT)
+        felt_v.append(s.felt_accel_mps2 * s.speed_mps * DT)
+        own_v.append(s.accel_mps2 * s.speed_mps * DT)
+    assert truck.state.speed_mps == 0.0
+    steps = sum(felt) - sum(own)  # the clutch's speed steps: the moving off and every upshift
+    assert steps > 0.5
+    assert abs(sum(felt)) < 1e-9
+    assert abs(sum(felt_v)) < 0.15 * abs(sum(own_v))  # (m/s)^2: about 1 against 10
+
+
 def test_energy_books_balance_with_grade_and_wind() -> None:
     truck = Truck(P, 11000.0, grade=lambda x: 0.02 * math.sin(x / 300.0), wind_mps=4.0)
     truck.reset(50.0 / 3.6)

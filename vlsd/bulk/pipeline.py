@@ -487,9 +487,8 @@ class BulkPipeline:
         self._engine_sa: list[int] = engine_sa.tolist()
         if p._offset is not None:  # Pipeline._sample: the offset's tick, every tick
             moving = np.where(fresh["speed_mps"], speed, math.nan).tolist()
-            slope = np.where(fresh["accel_mps2"], a_wheel, math.nan)  # Signals.accelerations
             mean = np.where(fresh[SENSED_MEAN], value[SENSED_MEAN], math.nan)
-            self._offset_in = list(zip(moving, slope.tolist(), mean.tolist(), strict=True))
+            self._offset_in = list(zip(moving, mean.tolist(), strict=True))
             columns.append(mean)  # Pipeline._row: the grade's accelerometer
         self._samples = list(zip(*(c.tolist() for c in columns), strict=True))
         self._verdicts: dict[tuple[int, bool], list[str]] = {}

@@ -96,9 +96,8 @@ class Pipeline:
         self._fit_rows: list[FitSample] | None = None
         # the accelerometer's offset, for the grade input (kept through resets: the sensor's)
         self._offset: AccelOffset | None = None
-        if cfg.grade_input:  # the wheel speed's slope lags by half its span (DerivedAccel)
-            lag = cfg.derived_accel_span_s / 2
-            self._offset = AccelOffset(self._dt, lag, cfg.grade_min_distance_m)
+        if cfg.grade_input:
+            self._offset = AccelOffset(self._dt, cfg.grade_min_distance_m)
 
     @property
     def accel_offset(self) -> AccelOffset | None:
@@ -183,8 +182,7 @@ class Pipeline:
         if self._offset is not None:
             signals = self._signals
             speed = signals.fresh_value("speed_mps", t)
-            a_wheel = signals.accelerations(t)[0]
-            self._offset.tick(t, speed, a_wheel, signals.fresh_value(SENSED_MEAN, t))
+            self._offset.tick(t, speed, signals.fresh_value(SENSED_MEAN, t))
         return self._judged(t, self._gate.check(t, ref is not None), ref)
 
     def _judged(

@@ -77,9 +77,11 @@ class Ecus:
         # A longitudinal accelerometer senses specific force, not acceleration: dv/dt plus the
         # component of gravity along the road, g sin(grade) (uphill positive; standing on a hill
         # it reads g sin(grade)). The wheel-speed derivative sees dv/dt alone. Same g as the
-        # physics, so that their difference is exactly the grade term.
+        # physics, so that their difference is exactly the grade term. The clutch's speed steps
+        # are felt spread over a fraction of a second (TruckState.felt_accel_mps2).
+        felt = s.felt_accel_mps2
         return (
-            s.accel_mps2
+            (s.accel_mps2 if felt != felt else felt)
             + self._g * math.sin(s.grade_rad)
             + self.accel_bias
             + self.rng.gauss(0, noise)

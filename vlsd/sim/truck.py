@@ -37,6 +37,14 @@ from vlsd.truck import RADS_TO_RPM, RPM_TO_RADS, TruckParams
 
 # Clutch modes.
 LOCKED = 0  # clutch closed: engine speed tied to wheel speed through the gear
+# The clutch closes in one step (`_engage`: engine and truck meet at a common speed), so the
+# truck's speed steps. A real clutch's last slip takes a fraction of a second, and the
+# accelerometer feels it: the step goes into the felt acceleration (TruckState.felt_accel_mps2)
+# over this long, so that what the accelerometer senses integrates to the speed. It did not:
+# on a tailored WLTC about 70 such steps, 0.01-0.6 m/s each, left the distance-weighted mean of
+# the sensed acceleration less dv/dt at -4 mm/s^2, as much as the accelerometer offset's whole
+# error budget (vlsd.pipeline.grade).
+CLUTCH_FELT_S = 0.2
 OPEN = 1  # clutch open: shifting, or rolling/standing in neutral; engine on its idle governor
 SLIP = 2  # clutch slipping while moving off
 
@@ -71,6 +79,9 @@ class TruckState:
     aux_j: float
     clutch_loss_j: float  # slip while moving off and engaging
     wind_mps: float = 0.0  # head wind (positive) or tail wind (negative) during the step
+    # what an accelerometer feels of the motion: the acceleration with the clutch's speed steps
+    # spread over CLUTCH_FELT_S (NaN: as `accel_mps2`)
+    felt_accel_mps2: float = math.nan
 
 
 class Truck:
@@ -195,6 +206,8 @@ class Truck:
         self._e = [0.0] * 8  # engine, brake, aero, roll, grade, driveline, aux, clutch
         self._shift_left = 0.0
         self._since_shift = 1e9
+        self._unfelt = 0.0  # the clutch's speed step not yet in the acceleration (m/s)
+        self._felt_rate = 0.0  # how fast it goes in (m/s^2)
         if gear is None:
             gear = self._choose_gear(self._v, pedal)
         self._gear = gear
@@ -240,7 +253,10 @@ class Truck:
         before = 0.5 * (self._m_open * self._v * self._v + j_e * self._w * self._w)
         m_locked = self._m_locked[self._gear]
         v = (self._m_open * self._v + j_e * g_over_r * self._w) / m_locked
-        self._v = v if v > 0.0 else 0.0
+        v = v if v > 0.0 else 0.0
+        self._unfelt += v - self._v
+        self._felt_rate = abs(self._unfelt) / CLUTCH_FELT_S
+        self._v = v
         self._w = self._v * g_over_r
         self._e[7] += before - 0.5 * m_locked * self._v * self._v
         self._mode = LOCKED
@@ -345,6 +361,7 @@ class Truck:
             e[6],
             e[7],
             wind,
+            a_eff + (self._felt(dt) if dt > 0.0 else 0.0),
         )
 
     def _road_loads(self, v: float) -> tuple[float, float, float, float, float]:
@@ -478,6 +495,15 @@ class Truck:
         else:
             e[5] -= f_drive * dx
         return w_new
+
+    def _felt(self, dt: float) -> float:
+        """This step's share of the clutch's speed steps, as an acceleration (m/s^2)."""
+        left = self._unfelt
+        if left == 0.0:
+            return 0.0
+        step = math.copysign(min(abs(left), self._felt_rate * dt), left)
+        self._unfelt = left - step
+        return step / dt
 
     def _update_clutch(self, dt: float, pedal: float, v: float) -> None:
         """Clutch and gear decisions after a step: shift, open against stalling, engage."""
