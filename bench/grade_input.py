@@ -68,6 +68,27 @@ the windows of excitation >= 0.1 m/s^2 (seed 31: 14 of 18 windows; seed 47: 13 o
 
 The six windows below 0.1 m/s^2 had -0.002 .. 0.098 m/s^2 (a pull at 0.2 m/s^2 on the flat
 has about 0.28); on them the variants were off by up to 56 % (trained) and 37 % (grade_input).
+
+`grade_input_true` is N4g with the simulator's offset (no truck knows it: a bound on what a
+better offset estimate could give), and each row keeps each offset's error (`offset_error_mps2`:
+the pipeline's and the carried one, less the simulator's). Measured on 2026-12-21 with the
+ensemble N4g, before and after the offset became H's least-squares slope over every moving tick
+(vlsd.pipeline.grade; commit e74ec1d, which also had the simulator's accelerometer feel the
+clutch), worst |error| % over T1-T3 on +-1.5 % hills, the pipeline's offset / a previous trip's /
+the simulator's (the masses as above; seed 59 at 7,100, 8,000, 8,900, 9,800, 10,600 kg):
+
+- seed 31: 5.33 / 2.73 / 3.01 before, 3.18 / 2.68 / 3.01 after;
+- seed 47: 1.79 / 2.25 / 2.18 before, 2.29 / 2.45 / 2.18 after;
+- seed 59: 3.73 / 1.71 / 1.54 before, 1.47 / 1.68 / 1.54 after; on +-3 %, the windows of
+  excitation >= 0.1 m/s^2: 5.49 / 2.89 / 2.60 before, 2.68 / 2.73 / 2.60 after;
+- seed 83 (never used before; 6,800, 7,600, 8,700, 9,600, 10,400 kg): 1.50 / 2.02 / 1.02
+  before, 1.04 / 1.12 / 1.02 after; on +-3 %, every window: 9.41 / 1.84 / 3.02 before, 3.10 /
+  3.21 / 3.02 after; those of excitation >= 0.1 m/s^2 (13 of 15): 3.17 / 1.20 / 1.18 before,
+  1.28 / 1.22 / 1.18 after.
+
+The offsets' errors at T1-T3 after: within 1.3 mm/s^2 (up to 6.9 before). What is left on
+seeds 31 and 47 is the network's own error at weak pulls (excitation 0.15-0.17 m/s^2), which
+the simulator's offset leaves too.
 """
 
 from __future__ import annotations

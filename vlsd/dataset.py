@@ -74,7 +74,7 @@ class DatasetSpec:
     # simulated accelerometer's own offset and an error of this sigma per run, drawn from its
     # seed (a manoeuvre is too short for the trip-long estimate, vlsd.pipeline.grade). The sigma
     # was set when that estimate ended 9 simulated WLTC cycles within -0.0064 .. +0.0029 m/s^2
-    # of the truth; its least-squares slope since 2026-12-21 is within 0.0011 at T1-T3 (the
+    # of the truth; its least-squares slope since 2026-12-21 is within 0.0013 at T1-T3 (the
     # shipped N4g was trained with this sigma)
     grade_offset_error_mps2: float = 0.003
 
