@@ -82,6 +82,23 @@ def test_offset_is_the_distance_weighted_mean_over_hills() -> None:
     assert uncounted.distance_m == pytest.approx(6000.0 - 120 * 20.0, rel=0.05)
 
 
+def test_hills_that_end_higher_do_not_read_as_offset() -> None:
+    """A trip over +-3 % hills that ends near a crest, about 5 m above its start: the end
+    point H(x) / x reads g * that height / 10.3 km as offset (5.8 mm/s^2 here); H's slope
+    against x does not (-0.9)."""
+    est = AccelOffset(0.1)
+    sv = kinetic = distance = 0.0
+    v_prev = math.nan
+    for t, v, s in drive(offset=0.03, hills_pct=3.0, km=10.25):
+        est.tick(t, v, s)
+        if v_prev == v_prev:
+            kinetic += 0.5 * (v * v - v_prev * v_prev)
+        sv, distance, v_prev = sv + s * v * 0.1, distance + v * 0.1, v
+    end_point = (sv - kinetic) / distance
+    assert end_point - 0.03 > 0.003  # the height gained, read as offset
+    assert est.value() == pytest.approx(0.03, abs=0.0015)
+
+
 def test_the_grade_rule_takes_off_a_known_offset() -> None:
     """A window on the flat whose accelerometer reads 0.08 m/s2 high looks like a 0.8 % grade:
     refused for it while the offset is not known, taken once it is; a real 1 % grade is still
