@@ -226,6 +226,8 @@ def test_the_felt_acceleration_integrates_to_the_speed() -> None:
     felt, own, felt_v, own_v = [], [], [], []
     for k in range(9000):
         s = truck.step(DT, 1.0 if k * DT < 35.0 else 0.0, 0.0 if k * DT < 60.0 else 0.5)
+        # while a step is felt the clutch is still settling (its controllers report it open)
+        assert s.clutch_settling == (s.felt_accel_mps2 != s.accel_mps2)
         felt.append(s.felt_accel_mps2 * DT)
         own.append(s.accel_mps2 * DT)
         felt_v.append(s.felt_accel_mps2 * s.speed_mps * DT)

@@ -23,7 +23,7 @@ from vlsd.sim.road import (
     read_profile,
 )
 from vlsd.sim.scenario import TRUTH_COLUMNS, ManoeuvreRun, RunSpec
-from vlsd.sim.truck import Truck
+from vlsd.sim.truck import CLUTCH_FELT_S, Truck
 from vlsd.sim.wind import GustyWind, parse_wind
 from vlsd.truck import REFERENCE_TRUCK
 
@@ -155,6 +155,27 @@ def test_accelerometer_senses_acceleration_plus_gravity_along_the_road(grade_pct
         assert sensed == pytest.approx(s.accel_mps2 + G * math.sin(s.grade_rad), abs=1e-12)
         assert ecus.accs(s)["accel_mps2"] == sensed
     assert s.accel_mps2 != pytest.approx(sensed, abs=0.1)  # the speed's derivative does not
+
+
+def test_the_accelerometer_feels_the_clutch_close_while_the_driveline_reads_open() -> None:
+    """Moving off: the clutch closes in one step and the speed steps; the accelerometer feels
+    that step over CLUTCH_FELT_S, and meanwhile CCVS1's clutch switch and ETC1 report the
+    driveline open, so no gate takes a sample the engine's torque does not explain."""
+    ecus = quiet_ecus()
+    truck = Truck(P, 9000.0)
+    truck.reset(0.0)
+    settling: list[tuple[int, float]] = []
+    for k in range(400):
+        s = truck.step(DT, 1.0, 0.0)
+        sensed = ecus.vdc2(s)["accel_mps2"]
+        assert sensed == pytest.approx(s.felt_accel_mps2 + G * math.sin(s.grade_rad), abs=1e-12)
+        if s.clutch_settling:
+            settling.append((k, sensed - s.accel_mps2))
+            assert ecus.ccvs1(s, False)["clutch_switch"] == 1.0  # reported open
+            assert ecus.etc1(s)["driveline_engaged"] == 0.0
+    first = [felt for k, felt in settling if k - settling[0][0] < 30]  # the moving off's step
+    assert len(first) == pytest.approx(CLUTCH_FELT_S / DT, abs=1)
+    assert min(first) > 0.0  # the engine's flywheel pushes the truck on
 
 
 def test_standing_on_a_hill_the_accelerometer_reads_the_grade() -> None:

@@ -13,10 +13,10 @@ averages to the height gained over the distance driven. Summed from the start of
 v^2 / 2, taken from the speed itself), so the offset is H's slope against x. `AccelOffset`
 fits that slope by least squares over every tick the truck moves (each weighted by its
 distance): the road's height enters as its covariance with x over the trip, not as the height
-at the trip's end, so hills that come and go average out. H(x) / x alone (as before
-2026-12-22) is off by g times the height gained over the distance.
+at the trip's end, so hills that come and go average out. H(x) / x alone (before
+this change) is off by g times the height gained over the distance.
 
-Until 2026-12-22 the ticks where the wheel speed's slope passed 0.5 m/s^2 were left out, against a
+Before this change the ticks where the wheel speed's slope passed 0.5 m/s^2 were left out, against a
 lag the estimate seemed to have on the WLTC's city driving. That lag was the simulator's (its
 clutch stepped the speed without the accelerometer feeling it: vlsd.sim.truck.CLUTCH_FELT_S), and
 the rule let the grade in: on hills the truck accelerates harder downhill than up, so the ticks

@@ -123,7 +123,7 @@ class Ecus:
     def ccvs1(self, s: TruckState, parking_brake: bool) -> dict[str, float | None]:
         speed_kmh = max(0.0, s.speed_mps * 3.6 + self.rng.gauss(0.0, self.config.speed_noise_kmh))
         if self.config.gearbox == "manual":
-            clutch: float | None = 0.0 if s.clutch_engaged else 1.0
+            clutch: float | None = 0.0 if s.clutch_engaged and not s.clutch_settling else 1.0
         else:
             clutch = None
         return {
@@ -137,7 +137,7 @@ class Ecus:
     def etc1(self, s: TruckState) -> dict[str, float | None]:
         p = self.params
         output_rpm = s.speed_mps / p.wheel_radius_m * p.final_drive * 60.0 / (2.0 * math.pi)
-        engaged = s.clutch_engaged and not s.shifting
+        engaged = s.clutch_engaged and not s.shifting and not s.clutch_settling
         # A torque converter's lockup clutch closes from second gear on, once the launch is over.
         locked = engaged and s.gear >= 2
         tc = self.config.gearbox == "torque_converter"

@@ -43,7 +43,11 @@ LOCKED = 0  # clutch closed: engine speed tied to wheel speed through the gear
 # over this long, so that what the accelerometer senses integrates to the speed. It did not:
 # on a tailored WLTC about 70 such steps, 0.01-0.6 m/s each, left the distance-weighted mean of
 # the sensed acceleration less dv/dt at -4 mm/s^2, as much as the accelerometer offset's whole
-# error budget (vlsd.pipeline.grade).
+# error budget (vlsd.pipeline.grade). Meanwhile the clutch is still settling
+# (TruckState.clutch_settling) and the truck's controllers report the driveline open: the
+# engine's torque does not carry the flywheel's share, and a gate that took those samples fed
+# the trip fit a force it could not explain (its first estimate on +-1.5 % hills came at 55 s of
+# gated driving instead of 23 s, vlsd evaluate's seed 0).
 CLUTCH_FELT_S = 0.2
 OPEN = 1  # clutch open: shifting, or rolling/standing in neutral; engine on its idle governor
 SLIP = 2  # clutch slipping while moving off
@@ -82,6 +86,10 @@ class TruckState:
     # what an accelerometer feels of the motion: the acceleration with the clutch's speed steps
     # spread over CLUTCH_FELT_S (NaN: as `accel_mps2`)
     felt_accel_mps2: float = math.nan
+    # the clutch's last slip: a speed step still being felt; the truck's controllers report the
+    # driveline as not yet closed meanwhile (vlsd.sim.ecu), as a real clutch is not closed
+    # until it stops slipping
+    clutch_settling: bool = False
 
 
 class Truck:
@@ -337,6 +345,7 @@ class Truck:
         if dt > 0.0:
             self._since_shift += dt
             self._update_clutch(dt, pedal, v_new)
+        felt = self._felt(dt) if dt > 0.0 else 0.0  # the clutch's speed steps, this step's share
         return TruckState(
             self._t,
             self._x,
@@ -361,7 +370,8 @@ class Truck:
             e[6],
             e[7],
             wind,
-            a_eff + (self._felt(dt) if dt > 0.0 else 0.0),
+            a_eff + felt,
+            felt != 0.0,
         )
 
     def _road_loads(self, v: float) -> tuple[float, float, float, float, float]:
