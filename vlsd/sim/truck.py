@@ -35,8 +35,6 @@ from dataclasses import dataclass
 
 from vlsd.truck import RADS_TO_RPM, RPM_TO_RADS, TruckParams
 
-# Clutch modes.
-LOCKED = 0  # clutch closed: engine speed tied to wheel speed through the gear
 # The clutch closes in one step (`_engage`: engine and truck meet at a common speed), so the
 # truck's speed steps. A real clutch's last slip takes a fraction of a second, and the
 # accelerometer feels it: the step goes into the felt acceleration (TruckState.felt_accel_mps2)
@@ -49,6 +47,9 @@ LOCKED = 0  # clutch closed: engine speed tied to wheel speed through the gear
 # the trip fit a force it could not explain (its first estimate on +-1.5 % hills came at 55 s of
 # gated driving instead of 23 s, vlsd evaluate's seed 0).
 CLUTCH_FELT_S = 0.2
+
+# Clutch modes.
+LOCKED = 0  # clutch closed: engine speed tied to wheel speed through the gear
 OPEN = 1  # clutch open: shifting, or rolling/standing in neutral; engine on its idle governor
 SLIP = 2  # clutch slipping while moving off
 
