@@ -79,9 +79,8 @@ class Ecus:
         # it reads g sin(grade)). The wheel-speed derivative sees dv/dt alone. Same g as the
         # physics, so that their difference is exactly the grade term. The clutch's speed steps
         # are felt spread over a fraction of a second (TruckState.felt_accel_mps2).
-        felt = s.felt_accel_mps2
         return (
-            (s.accel_mps2 if felt != felt else felt)
+            s.felt_accel_mps2
             + self._g * math.sin(s.grade_rad)
             + self.accel_bias
             + self.rng.gauss(0, noise)

@@ -84,13 +84,21 @@ class TruckState:
     aux_j: float
     clutch_loss_j: float  # slip while moving off and engaging
     wind_mps: float = 0.0  # head wind (positive) or tail wind (negative) during the step
-    # what an accelerometer feels of the motion: the acceleration with the clutch's speed steps
-    # spread over CLUTCH_FELT_S (NaN: as `accel_mps2`)
-    felt_accel_mps2: float = math.nan
-    # the clutch's last slip: a speed step still being felt; the truck's controllers report the
-    # driveline as not yet closed meanwhile (vlsd.sim.ecu), as a real clutch is not closed
-    # until it stops slipping
-    clutch_settling: bool = False
+    # this step's share of the clutch's speed steps, spread over CLUTCH_FELT_S (m/s^2)
+    clutch_felt_mps2: float = 0.0
+
+    @property
+    def felt_accel_mps2(self) -> float:
+        """What an accelerometer feels of the motion: the acceleration with the clutch's speed
+        steps spread over CLUTCH_FELT_S."""
+        return self.accel_mps2 + self.clutch_felt_mps2
+
+    @property
+    def clutch_settling(self) -> bool:
+        """The clutch's last slip: a speed step still being felt. The truck's controllers report
+        the driveline as not yet closed meanwhile (vlsd.sim.ecu), as a real clutch is not closed
+        until it stops slipping."""
+        return self.clutch_felt_mps2 != 0.0
 
 
 class Truck:
@@ -346,7 +354,6 @@ class Truck:
         if dt > 0.0:
             self._since_shift += dt
             self._update_clutch(dt, pedal, v_new)
-        felt = self._felt(dt) if dt > 0.0 else 0.0  # the clutch's speed steps, this step's share
         return TruckState(
             self._t,
             self._x,
@@ -371,8 +378,7 @@ class Truck:
             e[6],
             e[7],
             wind,
-            a_eff + felt,
-            felt != 0.0,
+            self._felt(dt) if dt > 0.0 else 0.0,
         )
 
     def _road_loads(self, v: float) -> tuple[float, float, float, float, float]:
