@@ -31,6 +31,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `vlsd replay` and `vlsd fleet` run
+
 import statistics
 import sys
 import tempfile

@@ -187,7 +187,7 @@ class _Sums:
     length k (2 or 3) with the constant 1 last (the intercept); beta[0] is the mass. Plain
     floats: numpy's per-call cost is far more than the arithmetic of matrices this small."""
 
-    __slots__ = ("n", "k", "za", "zz", "aa", "zy", "ay", "yy", "_solved", "_solved_n")
+    __slots__ = ("n", "k", "za", "zz", "aa", "zy", "ay", "yy")
 
     def __init__(self, k: int = 2) -> None:
         if k not in (2, 3):
@@ -198,8 +198,6 @@ class _Sums:
         self.za, self.zz, self.aa = [0.0] * (k * k), [0.0] * (k * k), [0.0] * (k * k)
         self.zy, self.ay = [0.0] * k, [0.0] * k
         self.yy = 0.0
-        self._solved: tuple[float, float, float] | None = None
-        self._solved_n = -1  # the n `_solved` is for
 
     def add(self, z: Sequence[float], a: Sequence[float], y: float) -> None:
         z, a, y = [float(v) for v in z], [float(v) for v in a], float(y)
@@ -217,33 +215,29 @@ class _Sums:
             ay[i] += ai * y
         self.yy += y * y
 
-    def add_many(self, z: np.ndarray, a: np.ndarray, y: np.ndarray) -> Callable[[int], _Sums]:
+    def add_many(self, z: np.ndarray, a: np.ndarray, y: np.ndarray) -> _Running:
         """`add` for each row of z and a (rows x k) and y, in order (numpy's cumulative sums
-        add in the same order as `add`); a call that gives the sums after the first c rows."""
+        add in the same order as `add`); the sums after each number of rows (`_Running`)."""
         m, k = len(y), self.k
         z, a, y = z.reshape(m, k), a.reshape(m, k), y.reshape(m)
 
-        def running(start: list[float], terms: np.ndarray) -> list[list[float]]:
-            return np.cumsum(np.vstack([np.asarray(start)[None], terms]), axis=0).tolist()
+        def running(start: list[float], terms: np.ndarray) -> np.ndarray:
+            return np.cumsum(np.vstack([np.asarray(start)[None], terms]), axis=0)
 
-        za = running(self.za, (z[:, :, None] * a[:, None, :]).reshape(m, k * k))
-        zz = running(self.zz, (z[:, :, None] * z[:, None, :]).reshape(m, k * k))
-        aa = running(self.aa, (a[:, :, None] * a[:, None, :]).reshape(m, k * k))
-        zy, ay = running(self.zy, z * y[:, None]), running(self.ay, a * y[:, None])
-        yy = running([self.yy], (y * y)[:, None])
-        n0 = self.n
-
-        def after(c: int) -> _Sums:
-            out = _Sums(k)
-            out.n = n0 + c
-            out.za, out.zz, out.aa, out.zy, out.ay = za[c], zz[c], aa[c], zy[c], ay[c]
-            out.yy = yy[c][0]
-            return out
-
-        last = after(m)
+        out = _Running(
+            k,
+            self.n,
+            running(self.za, (z[:, :, None] * a[:, None, :]).reshape(m, k * k)),
+            running(self.zz, (z[:, :, None] * z[:, None, :]).reshape(m, k * k)),
+            running(self.aa, (a[:, :, None] * a[:, None, :]).reshape(m, k * k)),
+            running(self.zy, z * y[:, None]),
+            running(self.ay, a * y[:, None]),
+            running([self.yy], (y * y)[:, None])[:, 0],
+        )
+        last = out.row(m)
         self.n, self.yy = last.n, last.yy
         self.za, self.zz, self.aa, self.zy, self.ay = last.za, last.zz, last.aa, last.zy, last.ay
-        return after
+        return out
 
     def __add__(self, other: _Sums) -> _Sums:
         """The sums of both fits' observations (one fit of them all)."""
@@ -255,30 +249,87 @@ class _Sums:
         out.yy = self.yy + other.yy
         return out
 
-    def solve(self) -> tuple[float, float, float] | None:
-        """(slope, intercept, slope's standard error), None while not determined (worked out
-        once per change of the sums)."""
-        if self._solved_n != self.n:
-            self._solved, self._solved_n = self._solve(), self.n
-        return self._solved
+    def columns(self) -> _Columns:
+        """The sums as one column."""
+        za, zz, aa, zy, ay = (np.array([v]) for v in (self.za, self.zz, self.aa, self.zy, self.ay))
+        return _Columns(self.k, np.array([self.n]), za, zz, aa, zy, ay, np.array([self.yy]))
 
-    def _solve(self) -> tuple[float, float, float] | None:
-        k = self.k
-        if self.n <= k:
-            return None
-        inv = _inverse(self.za, k)  # the normal equations with instruments: Z'A beta = Z'y
-        if inv is None:
-            return None
-        zy, ay, aa, zz = self.zy, self.ay, self.aa, self.zz
-        rows = range(k)
+    def solve(self) -> tuple[float, float, float] | None:
+        """(slope, intercept, slope's standard error), None while not determined."""
+        ok, slope, intercept, se = _solved(self.columns())
+        return (float(slope[0]), float(intercept[0]), float(se[0])) if ok[0] else None
+
+
+@dataclass
+class _Columns:
+    """Many states of one fit's sums side by side, one column each (`_Sums`' fields as
+    arrays: za (m, k * k), zy (m, k), n and yy (m,)): what `_solved` reads."""
+
+    k: int
+    n: np.ndarray
+    za: np.ndarray
+    zz: np.ndarray
+    aa: np.ndarray
+    zy: np.ndarray
+    ay: np.ndarray
+    yy: np.ndarray
+
+    def take(self, rows: np.ndarray) -> _Columns:
+        return _Columns(self.k, *(getattr(self, f)[rows] for f in _COLUMN_FIELDS))
+
+    def plus(self, sums: _Sums) -> _Columns:
+        """Each state with `sums` added (`_Sums.__add__`)."""
+        added = (getattr(self, f) + np.asarray(getattr(sums, f)) for f in _COLUMN_FIELDS)
+        return _Columns(self.k, *added)
+
+
+_COLUMN_FIELDS = ("n", "za", "zz", "aa", "zy", "ay", "yy")  # _Columns' arrays, in order
+
+
+@dataclass
+class _Running:
+    """A fit's sums after each number of rows `add_many` added (row c: after the first c)."""
+
+    k: int
+    n0: int
+    za: np.ndarray
+    zz: np.ndarray
+    aa: np.ndarray
+    zy: np.ndarray
+    ay: np.ndarray
+    yy: np.ndarray
+
+    def row(self, c: int) -> _Sums:
+        out = _Sums(self.k)
+        out.n = self.n0 + c
+        out.za, out.zz, out.aa = self.za[c].tolist(), self.zz[c].tolist(), self.aa[c].tolist()
+        out.zy, out.ay, out.yy = self.zy[c].tolist(), self.ay[c].tolist(), float(self.yy[c])
+        return out
+
+    def columns(self, c: np.ndarray) -> _Columns:
+        """The sums after each of many numbers of rows."""
+        sums = (self.za[c], self.zz[c], self.aa[c], self.zy[c], self.ay[c], self.yy[c])
+        return _Columns(self.k, self.n0 + c, *sums)
+
+
+def _solved(fit: _Columns) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per column: whether the fit is determined, its slope, intercept and the slope's standard
+    error. Each column's arithmetic in the order plain floats would take it (numpy's float64
+    operations round alike), so one column or many give the same."""
+    k = fit.k
+    za, zz, aa, zy, ay = (getattr(fit, f).T for f in ("za", "zz", "aa", "zy", "ay"))
+    rows = range(k)
+    with np.errstate(all="ignore"):  # undetermined columns' values are not read
+        inv, ok = _inverse(za, k)  # the normal equations with instruments: Z'A beta = Z'y
+        ok &= fit.n > k
         beta = [sum(inv[i * k + j] * zy[j] for j in rows) for i in rows]
         quad_aa = sum(beta[i] * sum(aa[i * k + j] * beta[j] for j in rows) for i in rows)
-        rss = self.yy - 2.0 * sum(b * v for b, v in zip(beta, ay, strict=True)) + quad_aa
-        s2 = max(rss, 0.0) / (self.n - k)
+        rss = fit.yy - 2.0 * sum(b * v for b, v in zip(beta, ay, strict=True)) + quad_aa
+        s2 = np.maximum(rss, 0.0) / (fit.n - k)
         # Var(beta) = s2 (Z'A)^-1 Z'Z (A'Z)^-1; the slope's, from the inverse's first row
         r0 = inv[:k]
         var = s2 * sum(r0[i] * sum(zz[i * k + j] * r0[j] for j in rows) for i in rows)
-        return beta[0], beta[-1], math.sqrt(max(var, 0.0))
+        return ok, np.asarray(beta[0]), np.asarray(beta[-1]), np.sqrt(np.maximum(var, 0.0))
 
 
 @dataclass
@@ -301,14 +352,42 @@ class _LoadSums:
         }
         return _LoadSums(self.wheel + other.wheel, accelerometer, self.seconds + other.seconds)
 
+    def columns(self) -> _LoadColumns:
+        """The sums as one column."""
+        accelerometer = {
+            term: (fits[0].columns(), fits[1].columns())
+            for term, fits in self.accelerometer.items()
+        }
+        return _LoadColumns(self.wheel.columns(), accelerometer, np.array([self.seconds]))
 
-def _inverse(m: list[float], k: int) -> list[float] | None:
-    """The inverse of the k x k matrix `m` (row by row; k 2 or 3) by its adjugate; a singular
-    or nearly singular one (its determinant's terms cancel to within CANCELLATION) by numpy's
-    LU, whose verdict on it stands (None: singular)."""
+
+@dataclass
+class _LoadColumns:
+    """Many states of one load's sums side by side (`_LoadSums`' fits as `_Columns`)."""
+
+    wheel: _Columns
+    accelerometer: dict[int, tuple[_Columns, _Columns]]
+    seconds: np.ndarray
+
+    def plus(self, sums: _LoadSums) -> _LoadColumns:
+        """Each state with `sums` added (`_LoadSums.__add__`)."""
+        accelerometer = {
+            term: (
+                fits[0].plus(sums.accelerometer[term][0]),
+                fits[1].plus(sums.accelerometer[term][1]),
+            )
+            for term, fits in self.accelerometer.items()
+        }
+        return _LoadColumns(self.wheel.plus(sums.wheel), accelerometer, self.seconds + sums.seconds)
+
+
+def _inverse(m: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The inverse of each column's k x k matrix (`m`: k * k rows, row by row; k 2 or 3) by its
+    adjugate, and whether it has one; a singular or nearly singular matrix (its determinant's
+    terms cancel to within CANCELLATION) by numpy's LU, whose verdict on it stands."""
     if k == 2:
         a, b, c, d = m
-        terms: tuple[float, ...] = (a * d, -b * c)
+        terms: tuple[np.ndarray, ...] = (a * d, -b * c)
         adj = [d, -b, -c, a]
     else:
         a, b, c, d, e, f, g, h, i = m
@@ -317,15 +396,24 @@ def _inverse(m: list[float], k: int) -> list[float] | None:
         adj = [c0, c * h - b * i, b * f - c * e, c1, a * i - c * g, c * d - a * f, c2]
         adj += [b * g - a * h, a * e - b * d]
     det = sum(terms)
-    if math.isfinite(det) and abs(det) > CANCELLATION * sum(map(abs, terms)):
-        return [v / det for v in adj]
-    try:
-        inv = np.linalg.inv(np.reshape(m, (k, k)))
-    except np.linalg.LinAlgError:
-        return None
-    if not np.all(np.isfinite(inv)):
-        return None
-    return inv.ravel().tolist()
+    ok = np.isfinite(det) & (np.abs(det) > CANCELLATION * sum(map(np.abs, terms)))
+    inv = np.array([v / det for v in adj])
+    for col in np.flatnonzero(~ok).tolist():
+        try:
+            lu = np.linalg.inv(m[:, col].reshape(k, k))
+        except np.linalg.LinAlgError:
+            continue
+        if np.all(np.isfinite(lu)):
+            inv[:, col], ok[col] = lu.ravel(), True
+    return inv, ok
+
+
+def _take_load(columns: _LoadColumns, rows: np.ndarray) -> _LoadColumns:
+    accelerometer = {
+        term: (fits[0].take(rows), fits[1].take(rows))
+        for term, fits in columns.accelerometer.items()
+    }
+    return _LoadColumns(columns.wheel.take(rows), accelerometer, columns.seconds[rows])
 
 
 def _means(values: np.ndarray) -> np.ndarray:
@@ -392,7 +480,7 @@ class TripFit:
             # where this load could not tell yet (a power cycle right after a loading stop),
             # the earlier load's seconds stay what the next is compared with
             if agrees is not None or self._earlier is None:
-                fitted = self._estimate_of(sums)
+                fitted = self._estimates(sums.columns())[0]
                 self._earlier = None if fitted is None else (sums, fitted)
         self._start_load()
 
@@ -474,17 +562,16 @@ class TripFit:
         observed = self._blocks(t, rows, gated)
         if observed is None:
             return [(False, None)] * len(ends)
-        counted, sums_after = self._observe_many(*observed)
+        counted, columns_after = self._observe_many(*observed)
         steps = np.searchsorted(np.asarray(ends), at[counted], side="right")
         last_of: dict[int, int] = {}  # step -> its last second (among this call's)
         for k, step in enumerate(steps.tolist()):
             last_of[step] = k
+        took = sorted(last_of)
+        fitted = iter(self._fitted(columns_after(np.array([last_of[s] for s in took], np.int64))))
+        took_set = set(took)
         for step in range(len(ends)):
-            last = last_of.get(step)
-            if last is None:
-                out.append((False, None))
-            else:
-                out.append((True, self._estimate_of(self._fitted_sums(sums_after(last))[0])))
+            out.append((True, next(fitted)) if step in took_set else (False, None))
         return out
 
     def _period_means(
@@ -556,10 +643,10 @@ class TripFit:
 
     def _observe_many(
         self, seconds: np.ndarray, settled: np.ndarray, ends: np.ndarray
-    ) -> tuple[np.ndarray, Callable[[int], _LoadSums]]:
+    ) -> tuple[np.ndarray, Callable[[np.ndarray], _LoadColumns]]:
         """`_observe` on arrays, for whole seconds (seconds x samples x columns), the sums and
         the grade left as it leaves them: the samples (of `ends`) that end the seconds counted,
-        and a call that gives this load's sums after the k-th of them."""
+        and a call that gives this load's sums after each k-th of them."""
         if self.calibration is not None:  # as `_observe`: the features, not the accelerations
             features = self.calibration.fit_features(seconds[:, :, : len(FEATURES)])
             seconds = np.concatenate([features, seconds[:, :, len(FEATURES) :]], axis=2)
@@ -622,17 +709,16 @@ class TripFit:
             mask = np.zeros(len(counted), dtype=bool)
             mask[rows] = True
             taken += [np.cumsum(mask)] * 2
-        counts = [c.tolist() for c in taken]
 
-        def sums_after(k: int) -> _LoadSums:
-            at = [c[k] for c in counts]
+        def columns_after(k: np.ndarray) -> _LoadColumns:
+            at = [c[k] for c in taken]
             pairs = {
-                0: (fits[0](at[1]), fits[2](at[3])),
-                1: (fits[1](at[2]), fits[3](at[4])),
+                0: (fits[0].columns(at[1]), fits[2].columns(at[3])),
+                1: (fits[1].columns(at[2]), fits[3].columns(at[4])),
             }
-            return _LoadSums(wheel_fit(at[0]), pairs, seconds_before + k + 1)
+            return _LoadColumns(wheel_fit.columns(at[0]), pairs, seconds_before + k + 1)
 
-        return ends[counted], sums_after
+        return ends[counted], columns_after
 
     def _observe(self, rows: np.ndarray, aux: np.ndarray, settled: bool) -> None:
         """One second's samples: the force per sample (the driveline model is not linear in
@@ -675,46 +761,93 @@ class TripFit:
     def estimate(self) -> FitEstimate | None:
         """The fit of the preferred regressor with enough seconds, of this load's seconds and
         the earlier load's while they agree (`new_load`); None while undetermined."""
-        return self._estimate_of(self._fitted_sums(self._sums)[0])
+        return self._fitted(self._sums.columns())[0]
 
     def _fitted_sums(self, sums: _LoadSums) -> tuple[_LoadSums, bool | None]:
-        """This load's seconds, with the earlier load's where this load's own fit, with
-        min_seconds and within carry_max_se_pct, agrees with theirs within carry_sigmas; and
-        whether it agrees (None: no earlier load, or this load's own fit cannot tell yet)."""
+        """This load's seconds, with the earlier load's where they agree (`_agrees`), and
+        whether they do."""
+        agrees = self._agrees(self._estimates(sums.columns())[0])
+        if agrees and self._earlier is not None:
+            return self._earlier[0] + sums, agrees
+        return sums, agrees
+
+    def _agrees(self, own: FitEstimate | None) -> bool | None:
+        """Whether this load's own fit, with min_seconds and within carry_max_se_pct, agrees
+        with the earlier load's within carry_sigmas (None: no earlier load, or this load's own
+        fit cannot tell yet)."""
         earlier = self._earlier
         if earlier is None:
-            return sums, None
-        own = self._estimate_of(sums)
+            return None
         cfg = self.config
         if own is None or own.seconds < cfg.min_seconds or not own.se_pct <= cfg.carry_max_se_pct:
-            return sums, None  # not yet sure enough to tell (a few seconds' error says little)
-        before_sums, before = earlier
+            return None  # not yet sure enough to tell (a few seconds' error says little)
+        before = earlier[1]
         limit = cfg.carry_sigmas * math.hypot(own.se_kg, before.se_kg)
-        if abs(own.mass_kg - before.mass_kg) > limit:
-            return sums, False  # another load, as far as this load's seconds tell now
-        return before_sums + sums, True
+        # False: another load, as far as this load's seconds tell now
+        return not abs(own.mass_kg - before.mass_kg) > limit
 
-    def _estimate_of(self, sums: _LoadSums) -> FitEstimate | None:
-        seconds = sums.seconds
+    def _fitted(self, columns: _LoadColumns) -> list[FitEstimate | None]:
+        """`estimate()` for each state of this load's sums: of them, or of them and the earlier
+        load's where they agree."""
+        own = self._estimates(columns)
+        earlier = self._earlier
+        if earlier is None:
+            return own
+        agree = [self._agrees(fit) is True for fit in own]
+        if not any(agree):
+            return own
+        rows = np.flatnonzero(agree)
+        both = iter(self._estimates(_take_load(columns, rows).plus(earlier[0])))
+        return [next(both) if a else fit for fit, a in zip(own, agree, strict=True)]
+
+    def _estimates(self, columns: _LoadColumns) -> list[FitEstimate | None]:
+        """The fit for each state of a load's sums: the first regressor of SOURCES with enough
+        seconds that is determined, of its instruments' fits the surer (the first where they
+        are as sure); None where none is."""
         cfg = self.config
-        with_speed = int(cfg.speed_term and seconds >= cfg.speed_term_seconds)
-        for source in SOURCES:
-            fits: tuple[_Sums, ...]
-            if source == "accelerometer":
-                fits = sums.accelerometer[with_speed]
-                if fits[0].n < cfg.min_accelerometer_share * seconds:
-                    continue
-            else:
-                fits = (sums.wheel,)
-            # of its instruments' fits, the surer (the first where they are as sure)
-            solved = [(fit, r) for fit in fits if (r := fit.solve()) is not None]
-            if not solved:
+        seconds = columns.seconds
+        m = len(seconds)
+        mass, se, intercept = np.full(m, math.nan), np.full(m, math.nan), np.full(m, math.nan)
+        used = np.zeros(m, np.int64)  # the chosen fit's observations
+        source = np.full(m, -1)  # into SOURCES
+        with_speed = seconds >= cfg.speed_term_seconds if cfg.speed_term else np.zeros(m, bool)
+        for term in (0, 1):  # the accelerometer's fits: the speed term's where it is due
+            rows = np.flatnonzero(with_speed == bool(term))
+            fits = [fit.take(rows) for fit in columns.accelerometer[term]]
+            enough = ~(fits[0].n < cfg.min_accelerometer_share * seconds[rows])
+            (ok_a, *first), (ok_b, *second) = _solved(fits[0]), _solved(fits[1])
+            ok_a, ok_b = ok_a & enough, ok_b & enough
+            surer = ok_b & (~ok_a | (second[2] < first[2]))
+            for pick, fit, (m_, d_, se_) in (
+                (ok_a & ~surer, fits[0], first),
+                (surer, fits[1], second),
+            ):
+                at = rows[pick]
+                mass[at], intercept[at], se[at], used[at] = (
+                    m_[pick],
+                    d_[pick],
+                    se_[pick],
+                    fit.n[pick],
+                )
+                source[at] = SOURCES.index("accelerometer")
+        rows = np.flatnonzero(source < 0)  # the wheel speed's fit
+        wheel = columns.wheel.take(rows)
+        ok, m_, d_, se_ = _solved(wheel)
+        at = rows[ok]
+        mass[at], intercept[at], se[at], used[at] = m_[ok], d_[ok], se_[ok], wheel.n[ok]
+        source[at] = SOURCES.index("wheel")
+        out: list[FitEstimate | None] = []
+        columns_ = (mass.tolist(), se.tolist(), used.tolist(), source.tolist(), intercept.tolist())
+        for m_k, se_k, n_k, source_k, d_k, gated in zip(
+            *columns_, columns.wheel.n.tolist(), strict=True
+        ):
+            if source_k < 0:
+                out.append(None)
                 continue
-            best, (m, d, se) = min(solved, key=lambda fit: fit[1][2])
             if self.calibration is not None:
-                m, se = self.calibration.fit_mass(m, se)
-            return FitEstimate(m, se, best.n, source, d, sums.wheel.n)
-        return None
+                m_k, se_k = self.calibration.fit_mass(m_k, se_k)
+            out.append(FitEstimate(m_k, se_k, n_k, SOURCES[source_k], d_k, gated))
+        return out
 
     def publishable(self, fit: FitEstimate | None) -> bool:
         cfg = self.config

@@ -39,10 +39,11 @@ from vlsd.replay import Replay, summarise
 from vlsd.session import POWER_CYCLE_GAP_S, PowerCycles, Session, WindowEstimate
 from vlsd.tripfit import FitEstimate, TripFit
 
-# windows per model call: numpy's per-call cost spread over them, while the arrays of one step
-# stay in the cache (measured here: ~356 us a window one at a time, ~60 us in 16-64, more again
-# past 256)
-MODEL_BATCH = 64
+# windows per model call: numpy's per-call cost spread over them. Measured here with one OpenBLAS
+# thread (what `vlsd replay` and `vlsd fleet` set), 591 windows of the shipped N4: 48 ms in
+# batches of 64, 45 in 128, 44 in 256, 42 in one; a window one at a time ~356 us. With OpenBLAS's
+# threads the CPU time of batches past 96 doubles (the threads spin), hence the setting.
+MODEL_BATCH = 256
 MAX_QUEUE = 4096  # calls waiting at most (a log without windows: its observations)
 
 

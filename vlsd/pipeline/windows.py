@@ -65,6 +65,8 @@ class WindowBuffer:
         self._rows: list[tuple[float, ...]] = []
         self._flags: list[str] = []  # per buffered sample: flag-only reason or ""
         self._t0 = 0.0
+        # the first rows of `_rows` as an array: the last window's, less the hop (None: none)
+        self._held: np.ndarray | None = None
 
     def add(self, t: float, row: tuple[float, ...], flag: str) -> Window | None:
         if not self._rows:
@@ -73,10 +75,13 @@ class WindowBuffer:
         self._flags.append(flag)
         if len(self._rows) < self.window_len:
             return None
-        # the rows' values in one pass (half the cost of np.asarray on a list of tuples)
-        values = itertools.chain.from_iterable(self._rows)
-        count = len(self._rows) * len(row)
-        rows = np.fromiter(values, np.float64, count).reshape(len(self._rows), len(row))
+        # only the rows since the last window into an array (in one pass: half the cost of
+        # np.asarray on a list of tuples), after the ones it left
+        held = self._held
+        new = self._rows if held is None else self._rows[len(held) :]
+        values = itertools.chain.from_iterable(new)
+        fresh = np.fromiter(values, np.float64, len(new) * len(row)).reshape(len(new), len(row))
+        rows = fresh if held is None else np.concatenate([held, fresh])
         flags = frozenset(f for f in self._flags if f)
         w = self.width
         if w is None:
@@ -85,6 +90,7 @@ class WindowBuffer:
             window = Window(self._t0, t, np.ascontiguousarray(rows[:, :w]), flags, rows[:, w:])
         del self._rows[: self.hop_len]
         del self._flags[: self.hop_len]
+        self._held = rows[self.hop_len :]
         self._t0 += self.hop_len * self.dt
         return window
 
@@ -92,6 +98,7 @@ class WindowBuffer:
         """A refused sample or a gap: the next window starts afresh."""
         self._rows.clear()
         self._flags.clear()
+        self._held = None
 
 
 __all__ = ["AUX", "Grid", "Window", "WindowBuffer"]
