@@ -9,7 +9,7 @@ import pytest
 
 from vlsd.aggregate import ActivationRule, AggregateConfig, Aggregator
 from vlsd.pipeline.config import FEATURES, gear_rpm_per_mps
-from vlsd.tripfit import FitEstimate, TripFit, TripFitConfig, _Sums
+from vlsd.tripfit import FitEstimate, TripFit, TripFitConfig, _solved, _Sums
 from vlsd.truck import REFERENCE_TRUCK
 
 DT = 0.1
@@ -90,6 +90,40 @@ def test_sums_recover_an_exact_line() -> None:
     assert m == pytest.approx(9000.0)
     assert d == pytest.approx(700.0)
     assert se == pytest.approx(0.0, abs=1e-3)
+
+
+def test_many_states_solve_each_as_alone() -> None:
+    """States side by side (the bulk path's estimates) solve exactly as each alone, a nearly
+    singular one (numpy's LU) and an undetermined one among them."""
+    rng = np.random.default_rng(3)
+    states = []
+    for kind in ("plain", "three", "near_singular", "too_few", "plain"):
+        sums = _Sums(3 if kind == "three" else 2)
+        for _ in range(2 if kind == "too_few" else 40):
+            s = rng.normal(0.0, 0.3)
+            z = (s, 1.0) if kind != "near_singular" else (1e-9 * s + 1.0, 1.0)
+            z = (s, rng.uniform(15, 25), 1.0) if kind == "three" else z
+            sums.add(z, z, 9000.0 * z[0] + 500.0 + rng.normal(0.0, 100.0))
+        states.append(sums)
+    for k in (2, 3):
+        mine = [s for s in states if s.k == k]
+        columns = mine[0].columns()
+        for other in mine[1:]:
+            one = other.columns()
+            columns = type(columns)(
+                k,
+                *(
+                    np.concatenate([getattr(columns, f), getattr(one, f)])
+                    for f in ("n", "za", "zz", "aa", "zy", "ay", "yy")
+                ),
+            )
+        ok, slope, intercept, se = _solved(columns)
+        for j, sums in enumerate(mine):
+            alone = sums.solve()
+            got = (float(slope[j]), float(intercept[j]), float(se[j])) if ok[j] else None
+            assert got == alone
+    assert states[3].solve() is None  # two observations of a two-term fit
+    assert states[0].solve() is not None and states[2].solve() is not None
 
 
 def test_hills_wind_and_accelerometer_offset_move_only_the_intercept() -> None:
