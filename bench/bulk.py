@@ -22,7 +22,8 @@ Electronics capture when it is there), each also written by python-can's BLF and
   (`TripFit.add_samples`, the bulk session's), the same estimates (checked).
 
 Each bulk run's windows and summary are checked equal to the streaming run's (masses within the
-batched model's rounding, `vlsd.bulk.replay.difference`). The load average
+batched model's rounding, `vlsd.bulk.replay.difference`). OpenBLAS runs on one thread unless
+OPENBLAS_NUM_THREADS says otherwise, as `vlsd replay` and `vlsd fleet` run it. The load average
 is recorded: other work on a shared machine slows caches, and so CPU time too.
 """
 
@@ -264,6 +265,7 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "repeat": args.repeat,
         "load_average_1min_after": round(os.getloadavg()[0], 2),
+        "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         "rows": rows,
     }
     out = Path(args.json)
