@@ -185,7 +185,8 @@ class FitEstimate:
 class _Sums:
     """Running sums of one instrumental-variables fit y = beta . a with instruments z, both of
     length k (2 or 3) with the constant 1 last (the intercept); beta[0] is the mass. Plain
-    floats: numpy's per-call cost is far more than the arithmetic of matrices this small."""
+    floats as it adds (numpy's per-call cost is far more than the arithmetic of matrices this
+    small); solved by `_solved`, which takes one state of the sums or many (`columns`)."""
 
     __slots__ = ("n", "k", "za", "zz", "aa", "zy", "ay", "yy")
 
@@ -369,6 +370,13 @@ class _LoadColumns:
     accelerometer: dict[int, tuple[_Columns, _Columns]]
     seconds: np.ndarray
 
+    def take(self, rows: np.ndarray) -> _LoadColumns:
+        accelerometer = {
+            term: (fits[0].take(rows), fits[1].take(rows))
+            for term, fits in self.accelerometer.items()
+        }
+        return _LoadColumns(self.wheel.take(rows), accelerometer, self.seconds[rows])
+
     def plus(self, sums: _LoadSums) -> _LoadColumns:
         """Each state with `sums` added (`_LoadSums.__add__`)."""
         accelerometer = {
@@ -406,14 +414,6 @@ def _inverse(m: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         if np.all(np.isfinite(lu)):
             inv[:, col], ok[col] = lu.ravel(), True
     return inv, ok
-
-
-def _take_load(columns: _LoadColumns, rows: np.ndarray) -> _LoadColumns:
-    accelerometer = {
-        term: (fits[0].take(rows), fits[1].take(rows))
-        for term, fits in columns.accelerometer.items()
-    }
-    return _LoadColumns(columns.wheel.take(rows), accelerometer, columns.seconds[rows])
 
 
 def _means(values: np.ndarray) -> np.ndarray:
@@ -797,7 +797,7 @@ class TripFit:
         if not any(agree):
             return own
         rows = np.flatnonzero(agree)
-        both = iter(self._estimates(_take_load(columns, rows).plus(earlier[0])))
+        both = iter(self._estimates(columns.take(rows).plus(earlier[0])))
         return [next(both) if a else fit for fit, a in zip(own, agree, strict=True)]
 
     def _estimates(self, columns: _LoadColumns) -> list[FitEstimate | None]:
@@ -837,9 +837,9 @@ class TripFit:
         mass[at], intercept[at], se[at], used[at] = m_[ok], d_[ok], se_[ok], wheel.n[ok]
         source[at] = SOURCES.index("wheel")
         out: list[FitEstimate | None] = []
-        columns_ = (mass.tolist(), se.tolist(), used.tolist(), source.tolist(), intercept.tolist())
+        fields = (mass.tolist(), se.tolist(), used.tolist(), source.tolist(), intercept.tolist())
         for m_k, se_k, n_k, source_k, d_k, gated in zip(
-            *columns_, columns.wheel.n.tolist(), strict=True
+            *fields, columns.wheel.n.tolist(), strict=True
         ):
             if source_k < 0:
                 out.append(None)
