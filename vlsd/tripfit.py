@@ -216,18 +216,19 @@ class _Sums:
             ay[i] += ai * y
         self.yy += y * y
 
-    def add_many(self, z: np.ndarray, a: np.ndarray, y: np.ndarray) -> _Running:
+    def add_many(self, z: np.ndarray, a: np.ndarray, y: np.ndarray) -> _Columns:
         """`add` for each row of z and a (rows x k) and y, in order (numpy's cumulative sums
-        add in the same order as `add`); the sums after each number of rows (`_Running`)."""
+        add in the same order as `add`); the sums after each number of rows (column c: after
+        the first c)."""
         m, k = len(y), self.k
         z, a, y = z.reshape(m, k), a.reshape(m, k), y.reshape(m)
 
         def running(start: list[float], terms: np.ndarray) -> np.ndarray:
             return np.cumsum(np.vstack([np.asarray(start)[None], terms]), axis=0)
 
-        out = _Running(
+        out = _Columns(
             k,
-            self.n,
+            self.n + np.arange(m + 1),
             running(self.za, (z[:, :, None] * a[:, None, :]).reshape(m, k * k)),
             running(self.zz, (z[:, :, None] * z[:, None, :]).reshape(m, k * k)),
             running(self.aa, (a[:, :, None] * a[:, None, :]).reshape(m, k * k)),
@@ -235,7 +236,7 @@ class _Sums:
             running(self.ay, a * y[:, None]),
             running([self.yy], (y * y)[:, None])[:, 0],
         )
-        last = out.row(m)
+        last = out.state(m)
         self.n, self.yy = last.n, last.yy
         self.za, self.zz, self.aa, self.zy, self.ay = last.za, last.zz, last.aa, last.zy, last.ay
         return out
@@ -283,34 +284,16 @@ class _Columns:
         added = (getattr(self, f) + np.asarray(getattr(sums, f)) for f in _COLUMN_FIELDS)
         return _Columns(self.k, *added)
 
-
-_COLUMN_FIELDS = ("n", "za", "zz", "aa", "zy", "ay", "yy")  # _Columns' arrays, in order
-
-
-@dataclass
-class _Running:
-    """A fit's sums after each number of rows `add_many` added (row c: after the first c)."""
-
-    k: int
-    n0: int
-    za: np.ndarray
-    zz: np.ndarray
-    aa: np.ndarray
-    zy: np.ndarray
-    ay: np.ndarray
-    yy: np.ndarray
-
-    def row(self, c: int) -> _Sums:
+    def state(self, c: int) -> _Sums:
+        """One column as `_Sums`."""
         out = _Sums(self.k)
-        out.n = self.n0 + c
+        out.n = int(self.n[c])
         out.za, out.zz, out.aa = self.za[c].tolist(), self.zz[c].tolist(), self.aa[c].tolist()
         out.zy, out.ay, out.yy = self.zy[c].tolist(), self.ay[c].tolist(), float(self.yy[c])
         return out
 
-    def columns(self, c: np.ndarray) -> _Columns:
-        """The sums after each of many numbers of rows."""
-        sums = (self.za[c], self.zz[c], self.aa[c], self.zy[c], self.ay[c], self.yy[c])
-        return _Columns(self.k, self.n0 + c, *sums)
+
+_COLUMN_FIELDS = ("n", "za", "zz", "aa", "zy", "ay", "yy")  # _Columns' arrays, in order
 
 
 def _solved(fit: _Columns) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -713,10 +696,10 @@ class TripFit:
         def columns_after(k: np.ndarray) -> _LoadColumns:
             at = [c[k] for c in taken]
             pairs = {
-                0: (fits[0].columns(at[1]), fits[2].columns(at[3])),
-                1: (fits[1].columns(at[2]), fits[3].columns(at[4])),
+                0: (fits[0].take(at[1]), fits[2].take(at[3])),
+                1: (fits[1].take(at[2]), fits[3].take(at[4])),
             }
-            return _LoadColumns(wheel_fit.columns(at[0]), pairs, seconds_before + k + 1)
+            return _LoadColumns(wheel_fit.take(at[0]), pairs, seconds_before + k + 1)
 
         return ends[counted], columns_after
 
