@@ -305,6 +305,8 @@ def test_without_arbitrary_address_capability_losing_means_cannot_claim_and_sile
     in_flight, rest = mine[: gave_up[0]], mine[gave_up[0] :]
     assert all(t - t_rival < IN_FLIGHT_S for t, _ in in_flight), in_flight
     assert [f for _, f in rest] == [cannot_claim]  # then silence, for two CVW periods
-    assert [f for _, f in answered] == [cannot_claim]
     t_retry, again = of_pgn(from_sa(retried, DAEMON_SA), PGN_ADDRESS_CLAIMED)[0]
     assert again == claim_frame(DAEMON_SA, name) and t_retry - t_rival >= 2.0 - 0.01
+    # the answer, before the new attempt (on a loaded machine the 0.4 s after the request can
+    # reach past the attempt at 2 s, whose claim is then among the frames after the request)
+    assert [f for t, f in answered if t < t_retry] == [cannot_claim]
