@@ -533,7 +533,6 @@ class TripFit:
         batch of a log's samples at once); `ends` split them into steps (increasing positions,
         the last len(samples)). Per step: whether it took a second, and `estimate()` after it.
         The same arithmetic in the same order as one sample at a time (tests/test_tripfit.py)."""
-        out: list[tuple[bool, FitEstimate | None]] = []
         if not samples:
             return [(False, None)] * len(ends)
         t = np.array([s[0] for s in samples], dtype=np.float64)
@@ -551,11 +550,11 @@ class TripFit:
         for k, step in enumerate(steps.tolist()):
             last_of[step] = k
         took = sorted(last_of)
-        fitted = iter(self._fitted(columns_after(np.array([last_of[s] for s in took], np.int64))))
-        took_set = set(took)
-        for step in range(len(ends)):
-            out.append((True, next(fitted)) if step in took_set else (False, None))
-        return out
+        ks = np.array([last_of[step] for step in took], np.int64)
+        fitted = dict(zip(took, self._fitted(columns_after(ks)), strict=True))
+        return [
+            (True, fitted[step]) if step in fitted else (False, None) for step in range(len(ends))
+        ]
 
     def _period_means(
         self, t: np.ndarray, rows: np.ndarray, gated: np.ndarray
